@@ -21,6 +21,8 @@ from vslam_fg.control.hybrid import (
     HybridParams,
     covariance_speed_scale,
     fov_filter,
+    simulate_ideal,
+    switch_bound,
 )
 from vslam_fg.control.parking import ParkingGains, parking_command, parking_lyapunov
 from vslam_fg.control.planner import PlannerParams, plan_fov_path, segment_directions
@@ -31,27 +33,11 @@ DT_S = 0.01
 DT_LOOP_S = 0.02
 POS_TOL_M = 0.02
 HEAD_TOL_RAD = math.radians(1.0)
-MAX_SWITCHES = 40
 
 
 def _run(start, feats, params, t_max_s=120.0):
-    ctl = HybridController(params)
-    p = np.asarray(start, dtype=np.float64)
-    max_beta, length, acquired = 0.0, 0.0, False
-    out = None
-    for _ in range(int(t_max_s / DT_LOOP_S)):
-        out = ctl.command(p, feats, None, dt_s=DT_LOOP_S)
-        if out.done:
-            break
-        beta, _ = feature_bearings(p, feats, params.forward_m)
-        acquired = acquired or bool(np.all(np.abs(beta) <= params.delta_rad))
-        if acquired:
-            max_beta = max(max_beta, float(np.max(np.abs(beta))))
-        q = integrate(p, out.v, out.w, DT_LOOP_S)
-        length += float(np.hypot(*(q[:2] - p[:2])))
-        p = q
-    assert out is not None
-    return p, out, max_beta, ctl.state.n_switches, length
+    res = simulate_ideal(start, feats, params, dt_s=DT_LOOP_S, t_max_s=t_max_s)
+    return res.final_xyt, res, res.max_beta_rad, res.n_switches, res.length_m
 
 
 def test_parking_converges_from_random_starts_without_fov() -> None:
@@ -127,10 +113,12 @@ def test_covariance_hook() -> None:
 
 FEATS = np.array([[3.0, 0.0], [2.5, 0.4], [3.5, -0.4]])
 POSITIONS = [(x, y) for x in (-2.0, -1.0, 0.0, 1.0) for y in (-1.5, 0.0, 1.5) if (x, y) != (0, 0)]
-# Every position (goals behind and beside the features included); two headings each (one for
-# d = 0.1 m) keep the suite fast. The full 88-start grid is measured in the report.
-STARTS = [(x, y, -math.pi + h * math.pi / 4) for x, y in POSITIONS for h in (1, 4)]
-STARTS_OFFSET = [(x, y, math.pi / 2) for x, y in POSITIONS]
+HEADINGS = [-math.pi + h * math.pi / 4 for h in range(8)]
+# The full 88-start grid at d = 0 (every position, goals behind and beside the features
+# included, 8 headings) and two headings per position at d = 0.1 m; all 176 starts run in
+# experiments/servoing/parking.py.
+STARTS = [(x, y, h) for x, y in POSITIONS for h in HEADINGS]
+STARTS_OFFSET = [(x, y, h) for x, y in POSITIONS for h in (HEADINGS[2], HEADINGS[4])]
 
 
 def _check_run(start, feats, params) -> float:
@@ -139,7 +127,9 @@ def _check_run(start, feats, params) -> float:
     assert math.hypot(p[0], p[1]) < POS_TOL_M, start
     assert abs(p[2]) < HEAD_TOL_RAD, start
     assert max_beta <= params.delta_rad, (start, math.degrees(max_beta))
-    assert n_sw <= MAX_SWITCHES, (start, n_sw)
+    # the bound the latched supervisor guarantees: sum over plans of 3 M + 3
+    assert n_sw <= switch_bound(out.plan_segments), (start, n_sw, out.plan_segments)
+    assert out.n_spiral <= sum(m + 1 for m in out.plan_segments), start
     return length
 
 
@@ -229,3 +219,14 @@ def test_shortest_known_answers() -> None:
     )
     assert best <= 2 * (r - r_m) / math.cos(delta) * (1 + 1e-4)
     assert best >= 2 * r * math.sin(phi / 2)
+
+
+def test_switch_bound_of_a_straight_run() -> None:
+    assert switch_bound([]) == 0
+    assert switch_bound([2, 0]) == 12
+    params = HybridParams()
+    _, out, max_beta, n_sw, _ = _run((-2.0, 0.0, math.pi / 2), FEATS, params)
+    # one straight segment: ROTATE -> TRACK [-> SPIRAL] [-> NOMINAL] [-> ROTATE (align)]
+    assert out.plan_segments == (1,)
+    assert out.status == "reached" and max_beta <= params.delta_rad
+    assert 1 <= n_sw <= switch_bound(out.plan_segments) == 6

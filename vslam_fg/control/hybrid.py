@@ -20,8 +20,10 @@ Bhattacharya, Murrieri and Bicchi, T-RO 2007 and Salaris et al., T-RO 2010) runs
   ``v`` down until some ``w`` keeps every predicted bearing ``beta_i + beta_i' dt`` within
   ``Delta - safety``, then clips ``w`` into that window. When a feature sits at the edge the
   clipped command is ``w = v sin(beta) / (rho + d cos(beta))``, the log-spiral law. The
-  reported mode is ``SPIRAL`` from the step the filter binds until every bearing is back inside
-  ``Delta - safety - hysteresis`` (hysteresis). When no FOV-feasible plan exists the
+  reported mode is ``SPIRAL`` from the step the filter binds (while tracking or in NOMINAL)
+  to the end of that stage: the label is latched, it is the strongest hysteresis, and it makes
+  the number of switches provably finite (the filter itself runs at every step whatever the
+  label, so the command does not depend on it). When no FOV-feasible plan exists the
   nominal law runs unfiltered (the filter can then deadlock against it); the features may
   leave the view and only the pose estimate carries the robot to the goal. Likewise a
   rotation in place that the filter holds without progress for ``stall_s`` (its target
@@ -38,12 +40,15 @@ What is proven (for the ideal kinematic model, continuous time): the planned pat
 feature within ``Delta - plan_margin`` (see :mod:`vslam_fg.control.planner`); each mode has
 its own Lyapunov function (``|e_h|`` in ROTATE, the remaining length ``r`` in TRACK, decreasing
 at rate ``|v| cos(e_h)`` while ``|e_h| < pi/2``, Aicardi's ``V`` in NOMINAL), and the switching
-sequence is monotone in the plan index, so the number of mode switches other than SPIRAL is at
-most ``(2 M + 2) (1 + max_replans)`` (the multiple-Lyapunov-function argument with a finite
-plan). The safety filter enforces ``|beta| <= Delta - safety`` to first order in ``dt``.
-What is only tested (``tests/control``): that the tracking error stays small enough that the
-filter binds rarely, that SPIRAL switches stay few, that the discrete-time loop converges to
-``(2 cm, 1 deg)`` from the grids and random starts of the tests, and ``d = 0.1 m``.
+sequence is monotone in the stage ``(plan, segment, rotating/tracking, nominal, aligning)``
+(the multiple-Lyapunov-function argument with a finite plan). Since SPIRAL is latched per
+stage, a segment adds at most 3 switches and the terminal stages 2, so a run whose plans have
+``M_1, ..., M_J`` segments switches at most ``sum_j (3 M_j + 3)`` times
+(:func:`switch_bound`; this holds in discrete time too, by construction of the labels).
+The safety filter enforces ``|beta| <= Delta - safety`` to first order in ``dt``.
+What is only tested (``tests/control``, ``experiments/servoing/parking.py``): that the
+discrete-time loop converges to ``(2 cm, 1 deg)`` from the grids and random starts,
+at ``d = 0`` and ``d = 0.1 m``, with every bearing within ``Delta``.
 
 Limits and hooks: the command is rate-limited by ``a_max`` and ``alpha_max`` and saturated by
 ``v_max`` and ``w_max`` (the FOV filter has priority over the acceleration limit);
@@ -67,6 +72,7 @@ from vslam_fg.control.parking import ParkingGains, parking_command, polar_coordi
 from vslam_fg.control.planner import FovPlan, PlannerParams, plan_fov_path
 from vslam_fg.errors import ConfigError
 from vslam_fg.geometry.se2 import wrap_angle
+from vslam_fg.models.unicycle import integrate
 
 logger = logging.getLogger(__name__)
 
@@ -93,8 +99,8 @@ class HybridParams:
             :func:`vslam_fg.control.fov.fov_half_angle_rad`), radians.
         forward_m: camera offset ``d`` ahead of the axle, metres.
         safety_rad: the FOV filter keeps bearings within ``Delta - safety``, radians.
-        hysteresis_rad: SPIRAL is left once every bearing is inside
-            ``Delta - safety - hysteresis``, radians.
+        hysteresis_rad: kept for compatibility and validated, no longer used: SPIRAL is
+            latched to the end of its stage (see the module docstring), radians.
         k_rot_per_s: gain of rotation in place, 1/s.
         rot_tol_rad: ROTATE -> TRACK when the heading error is below this, radians.
         k_s_per_s: speed gain on the distance left along a segment, 1/s.
@@ -538,17 +544,23 @@ def hybrid_step(
     v, w = rate_limit(v, w, state.v_mps, state.w_radps, dt_s, params)
     beta, rho = feature_bearings(pose, feats, params.forward_m)
     limit = params.delta_rad - params.safety_rad
-    boundary = st.boundary
+    # SPIRAL is latched for the rest of the stage (one segment's rotation, its tracking, the
+    # nominal law, the alignment): a stage enters SPIRAL at most once.
+    same_stage = (st.segment, st.rotating, st.aligning, st.n_replans, st.plan is None) == (
+        state.segment,
+        state.rotating,
+        state.aligning,
+        state.n_replans,
+        state.plan is None,
+    )
+    boundary = st.boundary and same_stage
     if (st.plan is None and not st.aligning) or st.unfiltered:
         # no FOV-feasible plan: the nominal law runs unfiltered (filtering it can deadlock);
         # the features may leave the view, the pose estimate carries the robot
-        boundary = False
+        pass
     elif bool(np.all(np.abs(beta) <= params.delta_rad)):
         v, w, changed = fov_filter(v, w, beta, rho, dt_s, limit, params.forward_m)
-        inner = bool(np.all(np.abs(beta) <= limit - params.hysteresis_rad))
-        boundary = (boundary or changed) and not (inner and not changed)
-    else:
-        boundary = False
+        boundary = boundary or changed
     st = replace(st, boundary=boundary)
     if boundary and mode in (Mode.TRACK, Mode.NOMINAL):
         mode = Mode.SPIRAL
@@ -583,3 +595,112 @@ class HybridController:
             self.state, goal_T_robot_xyt, features_goal_xy, cov, dt_s, self.params
         )
         return out
+
+
+@dataclass(frozen=True, kw_only=True)
+class IdealRun:
+    """Result of a closed loop with ideal kinematics and a perfect pose (:func:`simulate_ideal`).
+
+    Attributes:
+        final_xyt: (3,) final robot pose in the goal frame.
+        status: the controller's last status (``reached``, ``timeout``, ``running``, ...).
+        acquired: True once every feature was within ``Delta`` at some step.
+        max_beta_rad: largest ``|beta|`` over all features and steps after the acquisition,
+            radians (0 if never acquired).
+        n_switches: reported mode switches.
+        n_spiral: entries into SPIRAL (switches into it).
+        n_replans: replans of the supervisor.
+        length_m: executed axle path length, metres.
+        t_s: simulated time, seconds.
+        plan_length_m: length of the first plan, metres (None if no plan was found).
+        plan_segments: number of segments of every plan of the run, in order (0 for a
+            failed plan), for :func:`switch_bound`.
+    """
+
+    final_xyt: FloatArray
+    status: str
+    acquired: bool
+    max_beta_rad: float
+    n_switches: int
+    n_spiral: int
+    n_replans: int
+    length_m: float
+    t_s: float
+    plan_length_m: float | None
+    plan_segments: tuple[int, ...]
+
+
+def switch_bound(plan_segments: tuple[int, ...] | list[int]) -> int:
+    """Return the proven bound on the mode switches of a run with these plans.
+
+    Per plan of ``M`` segments the stages are ``ROTATE_k, TRACK_k`` (``k = 1..M``), ``NOMINAL``,
+    ``ROTATE`` (align), visited in this order, and SPIRAL is latched for the rest of a stage, so
+    each segment adds at most 3 switches (into TRACK, into SPIRAL, out of the segment) and the
+    terminal stages 2 (into SPIRAL during NOMINAL, into the alignment); a replan adds 1 (into
+    its first ROTATE). Total ``sum_j (3 M_j + 3)``, at most ``(3 M_max + 3)(1 + max_replans)``.
+    """
+    return int(sum(3 * m + 3 for m in plan_segments))
+
+
+def simulate_ideal(
+    start_xyt: ArrayLike,
+    features_goal_xy: ArrayLike,
+    params: HybridParams,
+    *,
+    dt_s: float,
+    t_max_s: float,
+) -> IdealRun:
+    """Run the hybrid controller on the ideal unicycle with a perfect pose, goal at the origin.
+
+    Each step the controller sees the true pose ``goal_T_robot`` (no covariance) and the
+    command is integrated exactly over ``dt`` (:func:`vslam_fg.models.unicycle.integrate`).
+
+    Args:
+        start_xyt: (3,) start pose in the goal frame.
+        features_goal_xy: (N, 2) features in the goal frame, metres.
+        params: controller parameters.
+        dt_s: control period, seconds.
+        t_max_s: simulated time limit, seconds.
+
+    Returns:
+        The run's figures (see :class:`IdealRun`).
+    """
+    feats = np.asarray(features_goal_xy, dtype=np.float64).reshape(-1, 2)
+    ctl = HybridController(params)
+    p = np.asarray(start_xyt, dtype=np.float64).reshape(3).copy()
+    max_beta, length, acquired = 0.0, 0.0, False
+    n_spiral, t, plan_len = 0, 0.0, None
+    segs: list[int] = []
+    status = "running"
+    for _ in range(int(t_max_s / dt_s)):
+        out = ctl.command(p, feats, None, dt_s=dt_s)
+        if plan_len is None and ctl.state.plan is not None:
+            plan_len = ctl.state.plan.length_m
+        if len(segs) <= ctl.state.n_replans and ctl.state.planned:
+            cur = ctl.state.plan
+            segs.append(0 if cur is None else cur.n_segments)
+        status = out.status
+        n_spiral += int(out.switched and out.mode == Mode.SPIRAL)
+        if out.done:
+            break
+        beta, _ = feature_bearings(p, feats, params.forward_m)
+        acquired = acquired or bool(np.all(np.abs(beta) <= params.delta_rad))
+        if acquired:
+            max_beta = max(max_beta, float(np.max(np.abs(beta))))
+        q = integrate(p, out.v, out.w, dt_s)
+        length += float(np.hypot(*(q[:2] - p[:2])))
+        p = q
+        t += dt_s
+    return IdealRun(
+        final_xyt=p,
+        status=status,
+        acquired=acquired,
+        max_beta_rad=max_beta,
+        n_switches=ctl.state.n_switches,
+        n_spiral=n_spiral,
+        n_replans=ctl.state.n_replans,
+        length_m=length,
+        t_s=t,
+        plan_length_m=plan_len,
+        plan_segments=tuple(segs),
+    )

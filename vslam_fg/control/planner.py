@@ -26,6 +26,7 @@ polyline replaces each spiral arc by chords, so its length is an upper bound on 
 from __future__ import annotations
 
 import heapq
+import logging
 import math
 from dataclasses import dataclass
 
@@ -34,6 +35,8 @@ from numpy.typing import ArrayLike, NDArray
 
 from vslam_fg.errors import ConfigError
 from vslam_fg.geometry.se2 import wrap_angle
+
+logger = logging.getLogger(__name__)
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
@@ -50,6 +53,11 @@ class PlannerParams:
         clearance_m: minimum distance of the axle path from every feature, metres.
         plan_margin_rad: the plan keeps bearings within ``Delta - plan_margin``, radians.
         refine_iters: passes of the local vertex descent.
+        fallback_levels: when the search fails, retry this many times with the grid
+            spacing (and the edge radius, down to ``1.5 spacing``) halved.
+        endpoint_rays: add graph nodes along the feasible directions of motion from the
+            start and the goal (finds plans where the features nearly fill the FOV and the
+            feasible cone is narrower than the grid's angular resolution).
     """
 
     spacing_m: float = 0.2
@@ -58,6 +66,8 @@ class PlannerParams:
     clearance_m: float = 0.3
     plan_margin_rad: float = math.radians(1.0)
     refine_iters: int = 16
+    fallback_levels: int = 0
+    endpoint_rays: bool = False
 
     def __post_init__(self) -> None:
         for name in ("spacing_m", "radius_m", "region_margin_m", "clearance_m"):
@@ -71,6 +81,8 @@ class PlannerParams:
             )
         if self.plan_margin_rad < 0 or self.refine_iters < 0:
             raise ConfigError("plan_margin_rad and refine_iters must be >= 0")
+        if self.fallback_levels < 0:
+            raise ConfigError(f"fallback_levels must be >= 0, got {self.fallback_levels}")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -261,6 +273,87 @@ def _refine(pts: FloatArray, check: _Checker, step_m: float, iters: int) -> Floa
     return p
 
 
+def _ray_nodes(
+    q: FloatArray, f: FloatArray, limit: float, d: float, spacing: float, radius: float
+) -> FloatArray:
+    """Return points along the feasible directions of motion from ``q`` (forwards and back).
+
+    Where the features nearly fill the FOV the feasible headings form a narrow interval that
+    the grid may miss; these rays give the endpoint its own candidate edges.
+    """
+    hs = np.linspace(-math.pi, math.pi, 180, endpoint=False)
+    ok = _bearings_ok(np.repeat(q[None], hs.size, 0), hs, f, limit, d)
+    hs = hs[ok]
+    if hs.size == 0:
+        return np.zeros((0, 2))
+    dist = np.arange(1, int(radius / spacing) + 1) * spacing
+    u = np.stack([np.cos(hs), np.sin(hs)], axis=1)
+    u = np.vstack([u, -u])
+    out: FloatArray = (q[None, None, :] + dist[None, :, None] * u[:, None, :]).reshape(-1, 2)
+    return out
+
+
+def _grid_search(
+    s: FloatArray,
+    g: FloatArray,
+    f: FloatArray,
+    check: _Checker,
+    h: float,
+    radius: float,
+    params: PlannerParams,
+) -> FloatArray | None:
+    """Return a feasible polyline ``s -> g`` from Dijkstra on a grid graph, or None."""
+    allp = np.vstack([s, g, f])
+    lo = allp.min(axis=0) - params.region_margin_m
+    hi = allp.max(axis=0) + params.region_margin_m
+    xs = np.arange(lo[0], hi[0] + 0.5 * h, h)
+    ys = np.arange(lo[1], hi[1] + 0.5 * h, h)
+    nx, ny = xs.size, ys.size
+    gx, gy = np.meshgrid(xs, ys, indexing="ij")
+    rays = [
+        _ray_nodes(q, f, check.limit, check.d, h, radius)
+        if params.endpoint_rays
+        else np.zeros((0, 2))
+        for q in (s, g)
+    ]
+    extra = np.vstack([*rays, s, g])
+    nodes = np.vstack([np.stack([gx.ravel(), gy.ravel()], axis=1), extra])
+    n = nodes.shape[0]
+    idx = np.arange(nx * ny).reshape(nx, ny)
+    r_cells = int(radius / h)
+    pairs = []
+    for di in range(0, r_cells + 1):
+        for dj in range(-r_cells, r_cells + 1):
+            if (di == 0 and dj <= 0) or math.hypot(di, dj) * h > radius:
+                continue
+            a = idx[: nx - di, max(0, -dj) : ny - max(0, dj)]
+            b = idx[di:nx, max(0, dj) : ny + min(0, dj)]
+            pairs.append(np.stack([a.ravel(), b.ravel()], axis=1))
+    others = np.arange(n)
+    for k in range(nx * ny, n):
+        near = others[(np.hypot(*(nodes - nodes[k]).T) <= radius) & (others != k)]
+        pairs.append(np.stack([np.full(near.size, k), near], axis=1))
+    # the rays of an endpoint are joined to it whatever their length
+    base = nx * ny
+    for q_idx, ray in zip((n - 2, n - 1), rays, strict=True):
+        ids = np.arange(base, base + ray.shape[0])
+        pairs.append(np.stack([np.full(ids.size, q_idx), ids], axis=1))
+        base += ray.shape[0]
+    edges = np.vstack(pairs).astype(np.int64)
+    edges = np.unique(np.sort(edges, axis=1), axis=0)
+    dirs = check(nodes[edges[:, 0]], nodes[edges[:, 1]])
+    edges = edges[dirs != 0]
+    w = np.hypot(*(nodes[edges[:, 1]] - nodes[edges[:, 0]]).T)
+    path = _dijkstra(n, edges, w, n - 2, n - 1)
+    if not path:
+        return None
+    pts = _string_pull(nodes[path], check)
+    pts = _refine(pts, check, 0.5 * h, params.refine_iters)
+    if not _feasible_chain(pts, check):
+        return None
+    return pts
+
+
 def plan_fov_path(
     start_xy: ArrayLike,
     goal_xyt: ArrayLike,
@@ -295,46 +388,21 @@ def plan_fov_path(
     if not limit > 0:
         raise ConfigError(f"plan margin {params.plan_margin_rad} leaves no FOV of {delta_rad}")
     check = _Checker(f, limit, forward_m, params.clearance_m)
-    if float(np.hypot(*(g - s))) < 1e-9:
-        pts = np.stack([s, g])
-    elif int(check(s[None], g[None])[0]) != 0:
-        pts = np.stack([s, g])
+    found: FloatArray | None = None
+    if float(np.hypot(*(g - s))) < 1e-9 or int(check(s[None], g[None])[0]) != 0:
+        found = np.stack([s, g])
     else:
-        allp = np.vstack([s, g, f])
-        lo = allp.min(axis=0) - params.region_margin_m
-        hi = allp.max(axis=0) + params.region_margin_m
-        h = params.spacing_m
-        xs = np.arange(lo[0], hi[0] + 0.5 * h, h)
-        ys = np.arange(lo[1], hi[1] + 0.5 * h, h)
-        nx, ny = xs.size, ys.size
-        gx, gy = np.meshgrid(xs, ys, indexing="ij")
-        nodes = np.vstack([np.stack([gx.ravel(), gy.ravel()], axis=1), s, g])
-        n = nodes.shape[0]
-        idx = np.arange(nx * ny).reshape(nx, ny)
-        r_cells = int(params.radius_m / h)
-        pairs = []
-        for di in range(0, r_cells + 1):
-            for dj in range(-r_cells, r_cells + 1):
-                if (di == 0 and dj <= 0) or math.hypot(di, dj) * h > params.radius_m:
-                    continue
-                a = idx[: nx - di, max(0, -dj) : ny - max(0, dj)]
-                b = idx[di:nx, max(0, dj) : ny + min(0, dj)]
-                pairs.append(np.stack([a.ravel(), b.ravel()], axis=1))
-        grid_nodes = np.arange(nx * ny)
-        for k in (n - 2, n - 1):
-            near = grid_nodes[np.hypot(*(nodes[: nx * ny] - nodes[k]).T) <= params.radius_m]
-            pairs.append(np.stack([np.full(near.size, k), near], axis=1))
-        edges = np.vstack(pairs).astype(np.int64)
-        dirs = check(nodes[edges[:, 0]], nodes[edges[:, 1]])
-        edges = edges[dirs != 0]
-        w = np.hypot(*(nodes[edges[:, 1]] - nodes[edges[:, 0]]).T)
-        path = _dijkstra(n, edges, w, n - 2, n - 1)
-        if not path:
-            return None
-        pts = _string_pull(nodes[path], check)
-        pts = _refine(pts, check, 0.5 * h, params.refine_iters)
-        if not _feasible_chain(pts, check):
-            return None
+        spacing, radius = params.spacing_m, params.radius_m
+        for _ in range(1 + params.fallback_levels):
+            found = _grid_search(s, g, f, check, spacing, radius, params)
+            if found is not None:
+                break
+            logger.debug("no plan at %.3f m spacing; refining the grid", spacing)
+            spacing *= 0.5
+            radius = max(0.5 * radius, 1.5 * spacing)
+    if found is None:
+        return None
+    pts = found
     dirs = check(pts[:-1], pts[1:])
     seg = pts[1:] - pts[:-1]
     heading = np.arctan2(seg[:, 1], seg[:, 0]) + np.where(dirs < 0, math.pi, 0.0)
