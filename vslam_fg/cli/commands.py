@@ -30,11 +30,13 @@ def _simulate_and_write(
 
 
 def simulate(args: argparse.Namespace) -> int:
-    """``vslam-fg simulate [SCENARIO] --seed N --out DIR``."""
-    from vslam_fg.sim.scenario import load_scenario
+    """``vslam-fg simulate [SCENARIO] --seed N --out DIR [--driver waypoint|explore]``."""
+    from vslam_fg.sim.scenario import load_scenario, with_driver
     from vslam_fg.sim.simulator import summarise
 
     scenario = load_scenario(args.scenario)
+    if getattr(args, "driver", None) is not None:
+        scenario = with_driver(scenario, args.driver)
     t0 = time.perf_counter()
     dataset, out = _simulate_and_write(
         scenario, args.seed, args.images_every, Path(args.out), not args.no_progress
@@ -195,6 +197,7 @@ def navigate(args: argparse.Namespace) -> int:
             out=Path(args.out),
             progress=bar,
             explore_seconds=args.explore_seconds,
+            explore_driver=args.explore_driver,
         )
     _emit(doc)
     return 0

@@ -69,6 +69,13 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="K",
         help="render and save every K-th camera frame (default: the scenario's; 0: none)",
     )
+    p.add_argument(
+        "--driver",
+        choices=["waypoint", "explore"],
+        default=None,
+        help="drive the route with the waypoint follower or the image-based exploration "
+        "strokes (default: the scenario's [robots.driver] kind)",
+    )
     _add_common(p, out_default="sim_out")
     p.set_defaults(func=_lazy("simulate"))
 
@@ -153,6 +160,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="goal pose x_m,y_m,theta_rad (repeatable); a keyframe key also works",
     )
     p.add_argument("--explore-seconds", type=float, default=None, help="explore only S s")
+    p.add_argument(
+        "--explore-driver",
+        choices=["explore", "waypoint"],
+        default="explore",
+        help="drive the exploration with the image-based back-and-forth strokes (default) "
+        "or the plain waypoint follower",
+    )
     _add_common(p, out_default="navigate_out")
     p.set_defaults(func=_lazy("navigate"))
 

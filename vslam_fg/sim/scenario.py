@@ -7,10 +7,12 @@ A scenario file (TOML, see ``scenarios/office.toml``) is loaded into frozen data
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING, Literal, cast
 
 from vslam_fg.errors import ConfigError, VslamError
 from vslam_fg.geometry.camera import CameraMount, PinholeCamera
@@ -19,6 +21,13 @@ from vslam_fg.models.noise import PixelNoise, WheelNoise
 from vslam_fg.models.unicycle import WheelParams
 from vslam_fg.sim._toml import Reader, parse, resolve
 from vslam_fg.sim.world import World, load_world
+
+if TYPE_CHECKING:
+    from vslam_fg.control.explore import ExploreParams
+
+#: Which law drives a simulated robot: the waypoint follower or the exploration strokes.
+DriverKind = Literal["waypoint", "explore"]
+DRIVER_KINDS: tuple[DriverKind, ...] = ("waypoint", "explore")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -114,9 +123,13 @@ class RobotConfig:
         pixel_noise: pixel noise and fraction of outlier tracks.
         start_pose_xyt: initial ``world_T_robot`` (x_m, y_m, theta_rad).
         waypoints_xy_m: route, (x, y) metres, followed in order.
-        driver: waypoint-follower parameters.
+        driver: waypoint-follower parameters (limits and gains of every driver).
         images_every: render and list every k-th camera frame as an image (0: no images;
             ``[robots.camera] images_every``; see :mod:`vslam_fg.sim.render`).
+        driver_kind: ``waypoint`` (:class:`~vslam_fg.sim.driver.WaypointDriver`, the
+            default) or ``explore`` (:class:`~vslam_fg.control.explore.ExploreDriver`);
+            ``[robots.driver] kind``.
+        explore: exploration tunables (``[robots.explore]``; None: the defaults).
     """
 
     name: str
@@ -132,6 +145,8 @@ class RobotConfig:
     waypoints_xy_m: tuple[tuple[float, float], ...]
     driver: DriverParams
     images_every: int = 0
+    driver_kind: DriverKind = "waypoint"
+    explore: ExploreParams | None = None
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -254,6 +269,9 @@ def _robot(r: Reader, index: int, world: World) -> RobotConfig:
     n.finish()
 
     d = r.table("driver")
+    kind = d.string("kind", "waypoint")
+    if kind not in DRIVER_KINDS:
+        raise d.fail("kind", f"must be one of {', '.join(DRIVER_KINDS)}, got {kind!r}")
     defaults = DriverParams()
     driver_kwargs = {
         k: d.number(k, getattr(defaults, k), low=0, low_open=True)
@@ -261,6 +279,7 @@ def _robot(r: Reader, index: int, world: World) -> RobotConfig:
     }
     d.finish()
     driver = _build(r, "driver", DriverParams, **driver_kwargs)
+    explore = _explore(r) if r.has("explore") else None
 
     start = r.vector("start_xy_m", 2)
     start_pose = (start[0], start[1], math.radians(r.number("start_heading_deg", 0.0)))
@@ -287,7 +306,40 @@ def _robot(r: Reader, index: int, world: World) -> RobotConfig:
         waypoints_xy_m=tuple((p[0], p[1]) for p in waypoints),
         driver=driver,  # type: ignore[arg-type]
         images_every=images_every,
+        driver_kind=kind,
+        explore=explore,
     )
+
+
+def _explore(r: Reader) -> ExploreParams:
+    """Read the ``[robots.explore]`` table into :class:`ExploreParams`."""
+    from vslam_fg.control.explore import ExploreParams
+
+    e = r.table("explore")
+    defaults = ExploreParams()
+    kwargs: dict[str, object] = {}
+    for f in dataclasses.fields(ExploreParams):
+        default = getattr(defaults, f.name)
+        if isinstance(default, bool):
+            kwargs[f.name] = e.boolean(f.name, default)
+        elif isinstance(default, int):
+            kwargs[f.name] = e.integer(f.name, default, low=0)
+        else:
+            kwargs[f.name] = e.number(f.name, default)
+    e.finish()
+    return cast("ExploreParams", _build(r, "explore", ExploreParams, **kwargs))
+
+
+def with_driver(scenario: Scenario, kind: str) -> Scenario:
+    """Return the scenario with every robot driven by ``kind`` (``waypoint`` or ``explore``).
+
+    Raises:
+        ConfigError: an unknown kind.
+    """
+    if kind not in DRIVER_KINDS:
+        raise ConfigError(f"driver must be one of {', '.join(DRIVER_KINDS)}, got {kind!r}")
+    robots = tuple(dataclasses.replace(rb, driver_kind=kind) for rb in scenario.robots)
+    return dataclasses.replace(scenario, robots=robots)
 
 
 def load_scenario(name_or_path: str | Path) -> Scenario:

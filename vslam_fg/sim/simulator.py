@@ -20,6 +20,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 import vslam_fg
+from vslam_fg.control.explore import ExploreDriver, ExploreParams
 from vslam_fg.errors import ConfigError
 from vslam_fg.io.records import (
     Dataset,
@@ -33,7 +34,7 @@ from vslam_fg.io.records import (
 )
 from vslam_fg.models.unicycle import quantise
 from vslam_fg.sim.driver import Driver, WaypointDriver
-from vslam_fg.sim.scenario import RobotConfig, Scenario, load_scenario
+from vslam_fg.sim.scenario import RobotConfig, Scenario, load_scenario, with_driver
 from vslam_fg.sim.sensors import encoder_step, make_tracks, poses_at, visible_pairs
 
 FloatArray = NDArray[np.float64]
@@ -141,6 +142,62 @@ def image_relpath(frame: int) -> str:
     return f"images/{frame:06d}.png"
 
 
+def simulated_camera(
+    scenario: Scenario, robot: RobotConfig, rng: np.random.Generator
+) -> Callable[[int, FloatArray], tuple[IntArray, FloatArray]]:
+    """Build the camera an on-line driver sees: visible landmarks from the true pose, noisy.
+
+    Each call projects the landmarks visible from ``world_T_robot`` (FOV, depth range, facing,
+    walls and boxes: :func:`~vslam_fg.sim.sensors.visible_pairs`), adds the robot's pixel
+    noise from ``rng`` and drops the points pushed out of the image. The track id is the
+    landmark id (a re-identifying front end); no outlier tracks are simulated here.
+
+    Args:
+        scenario: world and front-end model.
+        robot: camera, mount and pixel noise.
+        rng: pixel-noise random source.
+
+    Returns:
+        ``observe(t_ns, pose_xyt (3,)) -> (track_id (N,), uv_px (N, 2))``, sorted by id.
+    """
+    world, cam, std = scenario.world, robot.camera, robot.pixel_noise.std_px
+
+    def observe(t_ns: int, pose_xyt: FloatArray) -> tuple[IntArray, FloatArray]:
+        pairs = visible_pairs(world, cam, robot.mount, pose_xyt[None, :], scenario.features)
+        uv = pairs.uv_px
+        if std > 0:
+            uv = uv + rng.normal(0.0, std, size=uv.shape)
+        ok = (uv[:, 0] >= 0) & (uv[:, 0] < cam.width_px) & (uv[:, 1] >= 0)
+        ok &= uv[:, 1] < cam.height_px
+        ids = world.feature_id[pairs.landmark_idx[ok]].astype(np.int64)
+        order = np.argsort(ids, kind="stable")
+        return ids[order], uv[ok][order]
+
+    return observe
+
+
+def make_driver(
+    scenario: Scenario, robot: RobotConfig, rng: np.random.Generator
+) -> WaypointDriver | ExploreDriver:
+    """Build the robot's driver (``robot.driver_kind``) on its route.
+
+    Args:
+        scenario: the scenario (world, for the explorer's simulated camera).
+        robot: the robot.
+        rng: pixel noise of the explorer's camera (unused by the waypoint driver).
+    """
+    if robot.driver_kind == "waypoint":
+        return WaypointDriver(robot.waypoints_xy_m, robot.driver)
+    return ExploreDriver(
+        robot.waypoints_xy_m,
+        robot.driver,
+        robot.explore if robot.explore is not None else ExploreParams(),
+        robot.camera,
+        simulated_camera(scenario, robot, rng),
+        robot.camera_rate_hz,
+    )
+
+
 def simulate_robot(
     scenario: Scenario,
     robot: RobotConfig,
@@ -165,7 +222,10 @@ def simulate_robot(
     Returns:
         (robot data for the dataset, the motion record with unquantised encoders).
     """
-    driver = WaypointDriver(robot.waypoints_xy_m, robot.driver)
+    # the explorer's camera noise is a child stream of the feature stream: spawning does not
+    # advance it, so the tracks of a waypoint run are unchanged
+    rng_camera = rng_features.spawn(1)[0] if robot.driver_kind == "explore" else rng_features
+    driver = make_driver(scenario, robot, rng_camera)
     sub = None if report is None else (lambda f: report(0.7 * f))
     motion = drive(
         robot,
@@ -207,6 +267,13 @@ def simulate_robot(
         track_truth=tracks.track_truth,
         images=images,
     )
+    if isinstance(driver, ExploreDriver):
+        log.info(
+            "%s: explored with %d strokes over %d images",
+            robot.name,
+            sum(1 for _, ph, _ in driver.strokes if ph == "forward"),
+            driver.n_images,
+        )
     log.info(
         "%s: %.1f s, %d odometry samples, %d images, %d observations, %d/%d outlier intervals",
         robot.name,
@@ -226,6 +293,7 @@ def simulate(
     seed: int | None = None,
     progress: Progress | None = None,
     images_every: int | None = None,
+    driver: str | None = None,
 ) -> Dataset:
     """Simulate a scenario into a Dataset.
 
@@ -240,6 +308,8 @@ def simulate(
         seed: overrides the scenario's seed (the CLI's ``--seed``).
         progress: optional callable receiving the completed fraction in [0, 1].
         images_every: overrides every robot's ``images_every`` (0: no images).
+        driver: overrides every robot's ``driver_kind``: ``waypoint`` or ``explore``
+            (image-based back-and-forth exploration, :mod:`vslam_fg.control.explore`).
 
     Returns:
         The dataset: per robot, quantised wheel angles at the odometry rate, features at the
@@ -247,6 +317,8 @@ def simulate(
         landmarks; ``meta`` with scenario, seed and world names.
     """
     sc = scenario if isinstance(scenario, Scenario) else load_scenario(scenario)
+    if driver is not None:
+        sc = with_driver(sc, driver)
     used_seed = sc.seed if seed is None else int(seed)
     streams = np.random.default_rng(used_seed).spawn(2 * len(sc.robots))
     robots: dict[str, RobotData] = {}
@@ -259,18 +331,21 @@ def simulate(
         robots[robot.name] = data
     if progress is not None:
         progress(1.0)
+    meta = {
+        "source": "simulator",
+        "scenario": sc.name,
+        "scenario_origin": sc.origin,
+        "seed": str(used_seed),
+        "world": sc.world.name,
+        "generator": f"vslam_fg.sim {vslam_fg.__version__}",
+    }
+    if any(rb.driver_kind != "waypoint" for rb in sc.robots):
+        meta["driver"] = ",".join(rb.driver_kind for rb in sc.robots)
     return Dataset(
         name=f"sim-{sc.name}-seed{used_seed}",
         robots=robots,
         landmarks=Landmarks(id=sc.world.feature_id.copy(), xyz_m=sc.world.xyz_m.copy()),
-        meta={
-            "source": "simulator",
-            "scenario": sc.name,
-            "scenario_origin": sc.origin,
-            "seed": str(used_seed),
-            "world": sc.world.name,
-            "generator": f"vslam_fg.sim {vslam_fg.__version__}",
-        },
+        meta=meta,
     )
 
 
