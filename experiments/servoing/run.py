@@ -3,14 +3,18 @@
 Usage (from the repository root)::
 
     /tmp/venv/bin/python experiments/servoing/run.py [--n-goals N] [--out FILE] [--pixel-std PX]
+        [--map oracle|explored]
 
 ``--pixel-std 0`` is the noiseless-sensing variant (navigation camera without pixel noise).
 
 Maps come from groundtruth (``oracle_maps``: true landmarks, keyframes at true poses with the
 noisy pixels of the route), so that the figures measure the closed loop (estimation in the
-loop plus control) rather than the mapping error. Goals are chained: each goal is a random
-keyframe 1-4 m (route distance) from the previous one, kept as is (mapped) or moved sideways
-and turned (unmapped, virtual servoing).
+loop plus control) rather than the mapping error; ``--map explored`` uses the map that the
+exploration drive builds (iSAM2 replay of the route, ``explore_maps``, as ``vslam-fg navigate
+--explore``): mapped goals are then judged against the true pose at which the keyframe was
+taken, unmapped ones against the commanded pose in the map frame, so mapping error counts.
+Goals are chained: each goal is a random keyframe 1-4 m (route distance) from the previous
+one, kept as is (mapped) or moved sideways and turned (unmapped, virtual servoing).
 """
 
 from __future__ import annotations
@@ -25,15 +29,18 @@ from pathlib import Path
 import numpy as np
 
 from vslam_fg.config import from_table, read_toml
+from vslam_fg.control.route import n_mapped
 from vslam_fg.pipeline.job import git_hash
 from vslam_fg.pipeline.navigate import (
     GoalSpec,
     NavParams,
+    explore_maps,
     navigate_goals,
     oracle_maps,
     summarise,
 )
 from vslam_fg.sim.scenario import load_scenario
+from vslam_fg.sim.world import visible
 
 HERE = Path(__file__).resolve().parent
 
@@ -42,6 +49,8 @@ def pick_goals(maps, truth, cfg, rng, start_key):  # type: ignore[no-untyped-def
     goals = []
     cur = start_key
     keys = maps.topo.keys()
+    # a goal image must show >= 4 mapped landmarks (the eq. 2-3 minimum) to be a servo goal
+    keys = keys[[n_mapped(maps, int(k)) >= 4 for k in keys.tolist()]]
     for _ in range(int(cfg["n_goals"])):
         cand = []
         for k in keys.tolist():
@@ -75,6 +84,12 @@ def main() -> None:
     ap.add_argument("--n-goals", type=int, default=None)
     ap.add_argument("--out", default=str(HERE / "results.json"))
     ap.add_argument("--pixel-std", type=float, default=None, help="navigation pixel noise, px")
+    ap.add_argument(
+        "--map",
+        choices=("oracle", "explored"),
+        default=None,
+        help="oracle: built from groundtruth; explored: the iSAM2 map of the exploration drive",
+    )
     args = ap.parse_args()
     git = git_hash(HERE)  # the code that runs is the code at the start
     logging.basicConfig(level=logging.INFO, format="%(name)s %(message)s")
@@ -83,19 +98,36 @@ def main() -> None:
         cfg["n_goals"] = args.n_goals
     if args.pixel_std is not None:
         cfg["pixel_std_px"] = args.pixel_std
+    if args.map is not None:
+        cfg["map"] = args.map
     nav = from_table(NavParams, dict(cfg.get("nav", {})), "nav")
     nav = NavParams(**{**nav.__dict__, "pixel_std_px": cfg["pixel_std_px"]})
     sc = load_scenario(cfg["scenario"])
     seed = int(cfg["seed"])
     t0 = time.perf_counter()
-    maps, truth = oracle_maps(sc, seed=seed)
+    if cfg.get("map", "oracle") == "explored":
+        maps, truth, _ = explore_maps(sc, seed=seed, driver=cfg.get("explore_driver", "explore"))
+    else:
+        maps, truth = oracle_maps(sc, seed=seed)
     rng = np.random.default_rng(seed)
     start_key = int(maps.topo.keys()[0])
     goals = pick_goals(maps, truth, cfg, rng, start_key)
     start = maps.topo.keyframe(start_key).pose_xyt
+    # groundtruth side: how many mapped landmarks the camera really sees at each goal pose
+    # (a goal showing fewer than 4 cannot keep 4 goal features in view, whatever the control)
+    robot = sc.robots[0]
+    row = {int(f): i for i, f in enumerate(sc.world.feature_id.tolist())}
+    mapped_rows = [row[int(i)] for i in maps.features.ids.tolist() if int(i) in row]
+    n_true = [
+        int(visible(sc.world, robot.camera, robot.mount, g.true_xyt, mapped_rows).sum())
+        for g in goals
+    ]
     records = navigate_goals(
         sc, maps, goals, start_xyt=start, rng=np.random.default_rng(seed + 1), params=nav
     )
+    for rec, n in zip(records, n_true, strict=True):
+        rec["n_mapped_visible_at_goal_true"] = n
+    shows4 = [r for r in records if r["n_mapped_visible_at_goal_true"] >= 4]
     doc = {
         "config": cfg,
         "seed": seed,
@@ -104,6 +136,7 @@ def main() -> None:
         "summary": summarise(records),
         "summary_mapped": summarise([r for r in records if r.get("mapped")]),
         "summary_unmapped": summarise([r for r in records if not r.get("mapped")]),
+        "summary_goals_showing_4": summarise(shows4),
         "goals": records,
     }
     Path(args.out).write_text(json.dumps(doc, indent=2, default=float) + "\n")

@@ -101,3 +101,44 @@ def test_alpha_and_new_node(arena: tuple[Scenario, MapSet]) -> None:
     )
     assert len(maps.topo) == n0 + 1 and key in maps.topo
     assert maps.topo.route(key, alpha.keyframe)[-1] == alpha.keyframe
+
+
+#: share of the virtually visible features that the simulator really shows at unmapped goals
+#: (keyframe poses moved <= 25 cm sideways and turned <= 15 deg; measured 0.897 on the 120-s
+#: office map with seed 1; the missing ones are mostly seen at grazing incidence)
+MIN_VIRTUAL_PRECISION = 0.87
+
+
+def test_virtual_view_features_are_really_visible_at_unmapped_goals() -> None:
+    from vslam_fg.control.visibility import EvidenceParams
+    from vslam_fg.sim.world import visible
+
+    sc = load_scenario("office")
+    maps, _ = oracle_maps(sc, seed=0, max_seconds=120.0)
+    robot, world = sc.robots[0], sc.world
+    row = {int(f): i for i, f in enumerate(world.feature_id.tolist())}
+    rng = np.random.default_rng(1)
+    kfs = list(maps.topo.keyframes())
+    goals = []
+    for _ in range(40):
+        k = kfs[int(rng.integers(len(kfs)))].pose_xyt
+        off, turn = rng.uniform(-0.25, 0.25), math.radians(rng.uniform(-15.0, 15.0))
+        goals.append(k + np.array([-off * math.sin(k[2]), off * math.cos(k[2]), turn]))
+
+    def precision(params: VirtualParams) -> tuple[float, int]:
+        good = total = 0
+        for g in goals:
+            v = virtual_view(maps, robot.camera, robot.mount, g, params)
+            if v.landmark_id.size:
+                ok = visible(
+                    world, robot.camera, robot.mount, g, [row[int(i)] for i in v.landmark_id]
+                )
+                good += int(ok.sum())
+                total += int(v.landmark_id.size)
+        return good / max(total, 1), total
+
+    tight, n = precision(VirtualParams())
+    loose, _ = precision(VirtualParams(evidence=EvidenceParams(near_radius_m=1.0, lateral_m=1.0)))
+    assert n > 200
+    assert tight >= MIN_VIRTUAL_PRECISION
+    assert loose < tight

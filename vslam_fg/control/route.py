@@ -37,6 +37,7 @@ from numpy.typing import ArrayLike, NDArray
 from vslam_fg.control.fov import feature_bearings
 from vslam_fg.control.hybrid import ControlOutput, HybridController, HybridParams
 from vslam_fg.control.planner import plan_fov_path
+from vslam_fg.control.visibility import Evidence
 from vslam_fg.errors import ConfigError
 from vslam_fg.geometry.se2 import between, compose, inverse, transform_points, wrap_angle
 from vslam_fg.maps.mapset import MapSet
@@ -141,6 +142,7 @@ def leg_features(
     forward_m: float,
     clearance_m: float,
     max_features: int,
+    evidence: Evidence | None = None,
 ) -> SubGoal:
     """Keep the goal features that one straight leg from ``anchor`` to the goal keeps in view.
 
@@ -149,8 +151,10 @@ def leg_features(
     straight segment anchor -> goal, driven at one constant heading (forwards or backwards,
     whichever keeps more features), keeps ``|beta| <= limit_rad`` at both ends and passes
     ``clearance_m`` from it (:func:`vslam_fg.control.planner.segment_directions`; both ends
-    suffice on a straight line). The rotation in place at the goal from the segment heading
-    to the goal heading then keeps them in view too (both headings are feasible there).
+    suffice on a straight line), and, with ``evidence``, when the map vouches that nothing
+    hides it anywhere along the segment (:class:`vslam_fg.control.visibility.MapEvidence`).
+    The rotation in place at the goal from the segment heading to the goal heading then keeps
+    them in view too (both headings are feasible there).
 
     Args:
         sub: the goal (all its features).
@@ -160,16 +164,21 @@ def leg_features(
         forward_m: camera offset ``d``, metres.
         clearance_m: least distance of the axle path from a feature, metres.
         max_features: most features kept (the most central at the goal).
+        evidence: occlusion test along the segment (None: none).
 
     Returns:
         The goal restricted to those features (possibly none).
     """
     feats = sub.features_goal_xy()
-    anchor = between(sub.world_T_goal, np.asarray(anchor_xyt, np.float64).reshape(3))
+    anchor_w = np.asarray(anchor_xyt, np.float64).reshape(3)
+    anchor = between(sub.world_T_goal, anchor_w)
     beta_g, _ = feature_bearings(np.zeros(3), feats, forward_m)
     ok = np.abs(beta_g) <= limit_rad
     if anchor_ids is not None:
         ok &= np.isin(sub.landmark_id, np.asarray(anchor_ids, np.int64))
+    if evidence is not None and bool(np.any(ok)):
+        idx = np.flatnonzero(ok)
+        ok[idx] = evidence(sub.landmark_id[idx], anchor_w[:2], sub.world_T_goal[:2])
     seg_len = float(np.hypot(anchor[0], anchor[1]))
     if seg_len < 1e-3:
         beta_a, _ = feature_bearings(anchor, feats, forward_m)
@@ -206,6 +215,7 @@ def acquirable_features(
     forward_m: float,
     clearance_m: float,
     max_features: int,
+    evidence: Evidence | None = None,
 ) -> SubGoal:
     """Keep goal features in view at the goal that some heading at the anchor sees together.
 
@@ -213,14 +223,23 @@ def acquirable_features(
     (``anchor_ids``), beyond ``clearance_m`` from it, whose directions from the anchor fit in
     a window of ``2 limit_rad`` (so that a rotation in place acquires them all): then both
     ends of the leg are FOV-feasible and the multi-segment planner
-    (:func:`vslam_fg.control.planner.plan_fov_path`) can search between them.
+    (:func:`vslam_fg.control.planner.plan_fov_path`) can search between them. With
+    ``evidence``, only features the map vouches for at both ends are kept (the planned path
+    between them is not known here).
     """
     feats = sub.features_goal_xy()
-    anchor = between(sub.world_T_goal, np.asarray(anchor_xyt, np.float64).reshape(3))
+    anchor_w = np.asarray(anchor_xyt, np.float64).reshape(3)
+    anchor = between(sub.world_T_goal, anchor_w)
     beta_g, _ = feature_bearings(np.zeros(3), feats, forward_m)
     ok = np.abs(beta_g) <= limit_rad
     if anchor_ids is not None:
         ok &= np.isin(sub.landmark_id, np.asarray(anchor_ids, np.int64))
+    if evidence is not None and bool(np.any(ok)):
+        idx = np.flatnonzero(ok)
+        ids = sub.landmark_id[idx]
+        ok[idx] = evidence(ids, anchor_w[:2], anchor_w[:2]) & evidence(
+            ids, sub.world_T_goal[:2], sub.world_T_goal[:2]
+        )
     rel = feats - anchor[None, :2]
     ok &= np.hypot(rel[:, 0], rel[:, 1]) > clearance_m + forward_m
     idx = np.flatnonzero(ok)
@@ -236,6 +255,82 @@ def acquirable_features(
     return _with_features(sub, keep)
 
 
+def turn_at_goal(
+    sub: SubGoal,
+    anchor_xyt: ArrayLike,
+    pool: SubGoal,
+    *,
+    limit_rad: float,
+    forward_m: float,
+    clearance_m: float,
+    min_features: int,
+    max_features: int,
+    evidence: Evidence,
+) -> tuple[SubGoal, SubGoal] | None:
+    """Reach a goal whose features the leg cannot keep: drive to its position, then turn.
+
+    When no set of the goal image's features stays in view (and unoccluded) along the
+    straight leg anchor -> goal, the leg is split: first the goal *position* at a heading
+    ``h`` (the leg's direction, or its reverse), servoed on the features of ``pool`` (the
+    anchor's image) and of the goal image that one straight drive keeps in view and that
+    the map vouches for all along it (:func:`leg_features`); then a rotation in place at the
+    goal position to the goal heading, which acquires the goal features the map vouches for
+    at the goal (in view there by construction). ``pool`` may hold every mapped landmark:
+    the occlusion evidence and the bearings at both ends decide (the anchor image need not
+    have seen them; the rotation in place at the anchor acquires them).
+
+    Returns:
+        ``(q, goal)``: the intermediate sub-goal ``q`` (``key`` None, not final) and the goal
+        restricted to its vouched features in view; None when ``q`` has fewer than
+        ``min_features`` or the goal fewer than two (a goal image with fewer than
+        ``min_features`` usable features keeps the ones it has).
+    """
+    anchor = np.asarray(anchor_xyt, np.float64).reshape(3)
+    goal_xy = sub.world_T_goal[:2]
+    gi = np.flatnonzero(evidence(sub.landmark_id, goal_xy, goal_xy))
+    beta_g, _ = feature_bearings(np.zeros(3), sub.features_goal_xy()[gi], forward_m)
+    inside = np.abs(beta_g) <= limit_rad
+    gi, beta_g = gi[inside], beta_g[inside]
+    # the goal image may hold fewer than min_features usable ones: the turn keeps what it has
+    if gi.shape[0] < min(min_features, 2):
+        return None
+    gi = gi[np.argsort(np.abs(beta_g), kind="stable")][:max_features]
+    final = _with_features(sub, np.sort(gi))
+    ids, first = np.unique(
+        np.concatenate([pool.landmark_id, pool.spare_id, sub.landmark_id, sub.spare_id]),
+        return_index=True,
+    )
+    xy = np.concatenate(
+        [pool.features_world_xy, pool.spare_world_xy, sub.features_world_xy, sub.spare_world_xy]
+    )[first]
+    d = goal_xy - anchor[:2]
+    h = math.atan2(d[1], d[0]) if float(np.hypot(*d)) > 1e-3 else float(anchor[2])
+    best: SubGoal | None = None
+    for heading in (h, h + math.pi):
+        q = SubGoal(
+            world_T_goal=np.array([goal_xy[0], goal_xy[1], float(wrap_angle(heading))]),
+            landmark_id=ids,
+            features_world_xy=xy,
+            key=None,
+            final=False,
+        )
+        leg = leg_features(
+            q,
+            anchor,
+            None,
+            limit_rad=limit_rad,
+            forward_m=forward_m,
+            clearance_m=clearance_m,
+            max_features=max_features,
+            evidence=evidence,
+        )
+        if best is None or leg.landmark_id.shape[0] > best.landmark_id.shape[0]:
+            best = leg
+    if best is None or best.landmark_id.shape[0] < min_features:
+        return None
+    return best, final
+
+
 def select_legs(
     candidates: list[SubGoal],
     start_xyt: ArrayLike,
@@ -247,6 +342,8 @@ def select_legs(
     min_features: int,
     max_features: int,
     max_leg_m: float,
+    evidence: Evidence | None = None,
+    pool: SubGoal | None = None,
 ) -> list[SubGoal]:
     """Choose the route nodes to servo through: each leg one straight, FOV-feasible segment.
 
@@ -268,6 +365,11 @@ def select_legs(
         min_features: least number of features per leg.
         max_features: most features per leg.
         max_leg_m: longest leg, metres (the route hugs the mapped path through doors).
+        evidence: occlusion test along a leg (None: none), passed to :func:`leg_features`
+            and :func:`acquirable_features`; with it, a node no straight leg reaches is
+            split by :func:`turn_at_goal`.
+        pool: features :func:`turn_at_goal` may servo on (e.g. every mapped landmark;
+            None: the previous node's image).
 
     Returns:
         The sub-goals; the last one is the last candidate, marked ``final``.
@@ -293,10 +395,28 @@ def select_legs(
                 forward_m=forward_m,
                 clearance_m=clearance_m,
                 max_features=max_features,
+                evidence=evidence,
             )
             if leg.landmark_id.shape[0] >= min_features:
                 chosen = (j, leg)
                 break
+        if chosen is None and evidence is not None:
+            turn = turn_at_goal(
+                candidates[i],
+                anchor,
+                pool if pool is not None else candidates[max(i - 1, 0)],
+                limit_rad=limit_rad,
+                forward_m=forward_m,
+                clearance_m=clearance_m,
+                min_features=min_features,
+                max_features=max_features,
+                evidence=evidence,
+            )
+            if turn is not None:
+                log.info("route: node %d reached by a straight leg, then a turn in place", i)
+                q, leg = turn
+                out.append(q)
+                chosen = (i, leg)
         if chosen is None:
             log.info("route: no FOV-feasible straight leg to node %d; planner leg", i)
             leg = acquirable_features(
@@ -307,7 +427,18 @@ def select_legs(
                 forward_m=forward_m,
                 clearance_m=clearance_m,
                 max_features=max_features,
+                evidence=evidence,
             )
+            if leg.landmark_id.shape[0] < min_features and evidence is not None:
+                leg = acquirable_features(
+                    candidates[i],
+                    anchor,
+                    ids,
+                    limit_rad=limit_rad,
+                    forward_m=forward_m,
+                    clearance_m=clearance_m,
+                    max_features=max_features,
+                )
             if leg.landmark_id.shape[0] < min_features:
                 leg = restrict_to_view(
                     candidates[i],
@@ -357,6 +488,7 @@ def rescue_subgoals(
     limit_rad: float,
     min_features: int,
     step_back_m: tuple[float, ...] = (0.3, 0.6, 1.0, 1.5, 2.0),
+    evidence: Evidence | None = None,
 ) -> list[SubGoal] | None:
     """Return sub-goals replacing ``sub`` when no FOV-feasible plan reaches it from the robot.
 
@@ -379,6 +511,7 @@ def rescue_subgoals(
         limit_rad: bearing limit for the kept features, radians.
         min_features: least number of features kept.
         step_back_m: step-back distances tried, metres.
+        evidence: occlusion test for the kept features (None: none).
 
     Returns:
         The replacement sub-goals (the last one is ``sub`` with fewer features, ``final`` as
@@ -400,6 +533,7 @@ def rescue_subgoals(
             forward_m=params.forward_m,
             clearance_m=clearance,
             max_features=n_max,
+            evidence=evidence,
         )
 
     sel = acquire(sub)
@@ -427,6 +561,7 @@ def rescue_subgoals(
             forward_m=params.forward_m,
             clearance_m=clearance,
             max_features=n_max,
+            evidence=evidence,
         )
         for qa in (straight, acquire(q)):
             if qa.landmark_id.shape[0] < min_features or not _plan_exists(qa, robot, params):
@@ -434,6 +569,11 @@ def rescue_subgoals(
             keep = np.flatnonzero(np.isin(sub.landmark_id, qa.landmark_id))
             return [qa, _with_features(sub, keep)]
     return None
+
+
+def n_mapped(maps: MapSet, key: int) -> int:
+    """Return how many landmarks of the feature map a keyframe sees."""
+    return int(maps.features.contains(maps.topo.keyframe(key).landmark_id).sum())
 
 
 def keyframe_subgoal(maps: MapSet, key: int, *, final: bool) -> SubGoal:
@@ -456,14 +596,36 @@ def keyframe_subgoal(maps: MapSet, key: int, *, final: bool) -> SubGoal:
     )
 
 
-def nearest_keyframe(maps: MapSet, world_T_robot: ArrayLike, *, heading_weight_m: float) -> int:
+def nearest_keyframe(
+    maps: MapSet,
+    world_T_robot: ArrayLike,
+    *,
+    heading_weight_m: float,
+    linked_only: bool = False,
+    min_mapped: int = 0,
+) -> int:
     """Return the key of the keyframe closest to a pose.
 
-    The distance is ``|dp| + heading_weight_m * |dtheta|`` (metres-equivalent).
+    The distance is ``|dp| + heading_weight_m * |dtheta|`` (metres-equivalent). With
+    ``linked_only``, keyframes without any arc (e.g. a goal image that shares too few
+    landmarks with the map: no route starts there) are skipped, and so are keyframes that
+    see fewer than ``min_mapped`` landmarks of the feature map (no servo goal); when no
+    keyframe qualifies, all are considered.
     """
     keys = maps.topo.keys()
     if keys.shape[0] == 0:
         raise ConfigError("the topological map is empty")
+    if linked_only or min_mapped > 0:
+        ok = np.array(
+            [
+                (not linked_only or maps.topo.graph.degree(int(k)) > 0)
+                and n_mapped(maps, int(k)) >= min_mapped
+                for k in keys.tolist()
+            ],
+            dtype=bool,
+        )
+        if bool(np.any(ok)):
+            keys = keys[ok]
     poses = np.stack([maps.topo.keyframe(int(k)).pose_xyt for k in keys.tolist()])
     rel = between(poses, np.asarray(world_T_robot, np.float64)[None, :])
     cost = np.hypot(rel[:, 0], rel[:, 1]) + heading_weight_m * np.abs(rel[:, 2])
@@ -593,6 +755,8 @@ def route_subgoals(
     if not include_start and len(idx) > 1:
         idx = idx[1:]
     keys = [path[i] for i in idx]
+    # nodes that see no mapped landmark cannot be servoed to: skip them (not the goal)
+    keys = [k for k in keys[:-1] if n_mapped(maps, k) > 0] + keys[-1:]
     return [keyframe_subgoal(maps, k, final=(i == len(keys) - 1)) for i, k in enumerate(keys)]
 
 
@@ -644,6 +808,7 @@ class RouteFollower:
             unfiltered nominal fallback runs).
         max_rescues: most successful rescues per route (a failed one is tried once per
             sub-goal); None: two per sub-goal plus two.
+        evidence: occlusion test for the features a rescue keeps (None: none).
     """
 
     def __init__(
@@ -654,6 +819,7 @@ class RouteFollower:
         min_features: int = 4,
         rescue_limit_rad: float | None = None,
         max_rescues: int | None = None,
+        evidence: Evidence | None = None,
     ):
         if not subgoals:
             raise ConfigError("a route needs at least one sub-goal")
@@ -661,6 +827,7 @@ class RouteFollower:
         self.params = params
         self.min_features = int(min_features)
         self.rescue_limit_rad = rescue_limit_rad
+        self.evidence = evidence
         self.max_rescues = 2 * len(subgoals) + 2 if max_rescues is None else int(max_rescues)
         self.n_rescues = 0
         self.tight = [False] * len(self.subgoals)
@@ -688,14 +855,19 @@ class RouteFollower:
         self._tried = self.controller
         new = None
         # fewer features than min_features only when no set of min_features has a plan
-        # (e.g. fewer are in view at the goal): a kept feature beats a lost one
-        for m in range(self.min_features, min(self.min_features, 2) - 1, -1):
+        # (e.g. fewer are in view at the goal): a kept feature beats a lost one; features
+        # the map does not vouch for (occlusion evidence) only when no vouched set has one
+        tests = (self.evidence, None) if self.evidence is not None else (None,)
+        for evidence, m in itertools.product(
+            tests, range(self.min_features, min(self.min_features, 2) - 1, -1)
+        ):
             new = rescue_subgoals(
                 self.current,
                 world_T_robot_est,
                 self._params_of(self.index),
                 limit_rad=self.rescue_limit_rad,
                 min_features=m,
+                evidence=evidence,
             )
             if new is not None:
                 break

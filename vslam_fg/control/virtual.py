@@ -7,11 +7,9 @@ only under this **co-visibility rule** (:func:`covisible_mask`):
 
 1. it projects inside the virtual image (``margin_px`` from the border) and the camera's depth
    range (:func:`vslam_fg.geometry.camera.in_view`), and
-2. some keyframe saw it from *near the goal* (keyframe position within ``near_radius_m`` of the
-   goal position), **or** some keyframe saw it from *the side the goal faces it from*: the
-   directions landmark->keyframe and landmark->goal differ by at most ``cone_deg`` and the
-   keyframe is at least ``range_ratio_min`` times as far from the landmark as the goal is
-   (so that the goal lies close to a line of sight that was actually free).
+2. the map vouches that nothing hides it from the goal position
+   (:class:`vslam_fg.control.visibility.MapEvidence`): some keyframe saw it from near the
+   goal, or the goal lies close to a line of sight from a keyframe to it that was free.
 
 A set alpha of at least ``min_features`` virtually visible features is chosen together with the
 keyframe D that sees them (:func:`choose_alpha`): among the keyframes that see at least
@@ -34,12 +32,13 @@ from __future__ import annotations
 
 import logging
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from vslam_fg.control.route import SubGoal
+from vslam_fg.control.visibility import Evidence, EvidenceParams, MapEvidence
 from vslam_fg.errors import ConfigError
 from vslam_fg.geometry.camera import CameraMount, PinholeCamera, in_view, project, world_to_camera
 from vslam_fg.geometry.se2 import between, wrap_angle
@@ -57,32 +56,29 @@ class VirtualParams:
     """Parameters of virtual images, the choice of alpha and the Gamma planner.
 
     Attributes:
-        near_radius_m: a keyframe this close to the goal vouches for what it saw, metres.
-        cone_deg: largest angle between the landmark->keyframe and landmark->goal rays, deg.
-        range_ratio_min: the vouching keyframe is at least this fraction of the goal's range
-            from the landmark.
+        evidence: the occlusion rule of rule 2.
         margin_px: border of the virtual image inside which features do not count, pixels.
         min_features: least size of alpha.
         heading_weight_m: metres-equivalent of one radian when ranking keyframes.
         gamma_step_m: step of the Gamma planner along the line to the nearest keyframe, metres.
+        gamma_lines: the Gamma planner tries the lines to this many nearest keyframes.
     """
 
-    near_radius_m: float = 1.0
-    cone_deg: float = 20.0
-    range_ratio_min: float = 0.8
+    evidence: EvidenceParams = field(default_factory=EvidenceParams)
     margin_px: float = 10.0
     min_features: int = 4
     heading_weight_m: float = 0.5
     gamma_step_m: float = 0.25
+    gamma_lines: int = 5
 
     def __post_init__(self) -> None:
-        for name in ("near_radius_m", "cone_deg", "gamma_step_m"):
+        for name in ("gamma_step_m",):
             if not getattr(self, name) > 0:
                 raise ConfigError(f"{name} must be positive, got {getattr(self, name)}")
         if self.min_features < 1:
             raise ConfigError(f"min_features must be >= 1, got {self.min_features}")
-        if not 0 <= self.range_ratio_min <= 1:
-            raise ConfigError(f"range_ratio_min must be in [0, 1], got {self.range_ratio_min}")
+        if self.gamma_lines < 1:
+            raise ConfigError(f"gamma_lines must be >= 1, got {self.gamma_lines}")
 
 
 def virtual_image(
@@ -115,6 +111,9 @@ def covisible_mask(
 ) -> BoolArray:
     """Apply rule 2 of the module docstring: which landmarks some keyframe vouches for.
 
+    The rule is :class:`vslam_fg.control.visibility.MapEvidence` at the goal position with
+    the thresholds of ``params``.
+
     Args:
         maps: the maps (keyframes and their landmark ids; landmark positions).
         world_T_goal: (3,) goal pose.
@@ -124,28 +123,10 @@ def covisible_mask(
     Returns:
         (N,) booleans.
     """
-    goal = np.asarray(world_T_goal, np.float64)
-    ids = np.asarray(landmark_id, np.int64).reshape(-1)
-    out = np.zeros(ids.shape[0], dtype=np.bool_)
-    if ids.shape[0] == 0:
-        return out
-    xy = maps.features.xyz_m[maps.features.rows_of(ids), :2]
-    cos_cone = math.cos(math.radians(params.cone_deg))
-    for i, j in enumerate(ids.tolist()):
-        keys = maps.topo.observers(j)
-        if keys.shape[0] == 0:
-            continue
-        kp = np.stack([maps.topo.keyframe(int(k)).pose_xyt[:2] for k in keys.tolist()])
-        if bool(np.any(np.hypot(*(kp - goal[:2]).T) <= params.near_radius_m)):
-            out[i] = True
-            continue
-        to_goal = goal[:2] - xy[i]
-        r_goal = float(np.hypot(*to_goal))
-        to_kf = kp - xy[i]
-        r_kf = np.hypot(to_kf[:, 0], to_kf[:, 1])
-        cosang = (to_kf @ to_goal) / np.maximum(r_kf * r_goal, 1e-12)
-        out[i] = bool(np.any((cosang >= cos_cone) & (r_kf >= params.range_ratio_min * r_goal)))
-    return out
+    ev = MapEvidence(maps, params.evidence)
+    goal = np.asarray(world_T_goal, np.float64).reshape(3)
+    mask: BoolArray = ev.visible_from(goal[None, :2], landmark_id)[0]
+    return mask
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -195,10 +176,12 @@ class AlphaChoice:
     Attributes:
         keyframe: key of D.
         view: the virtual view restricted to alpha.
+        others: the other virtually visible features (spares for re-selection).
     """
 
     keyframe: int
     view: VirtualView
+    others: VirtualView
 
 
 def choose_alpha(
@@ -207,47 +190,66 @@ def choose_alpha(
     mount: CameraMount,
     world_T_goal: ArrayLike,
     params: VirtualParams,
+    *,
+    evidence: Evidence | None = None,
 ) -> AlphaChoice | None:
     """Choose alpha (>= ``min_features`` virtually visible features) and the keyframe D.
 
     D is the keyframe closest to the goal among those that see at least ``min_features`` of the
-    virtually visible landmarks; alpha is their intersection. None when no keyframe qualifies.
+    virtually visible landmarks; alpha is their intersection. With ``evidence`` (occlusion
+    along the straight drive D -> goal, :class:`vslam_fg.control.visibility.MapEvidence`),
+    alpha keeps only the shared features vouched for all along it, and D is the closest
+    keyframe for which that leaves ``min_features``; when none does, the rule without
+    ``evidence`` decides. None when no keyframe qualifies.
     """
     view = virtual_view(maps, camera, mount, world_T_goal, params)
     if view.landmark_id.shape[0] < params.min_features:
         return None
     goal = view.world_T_goal
-    best: tuple[float, int, NDArray[np.bool_]] | None = None
+    ranked: list[tuple[float, int, NDArray[np.bool_], FloatArray]] = []
     for kf in maps.topo.keyframes():
         shared = np.isin(view.landmark_id, kf.landmark_id)
         if int(shared.sum()) < params.min_features:
             continue
         rel = between(goal, kf.pose_xyt)
         cost = float(np.hypot(rel[0], rel[1]) + params.heading_weight_m * abs(rel[2]))
-        if best is None or cost < best[0]:
-            best = (cost, kf.key, shared)
-    if best is None:
+        ranked.append((cost, kf.key, shared, kf.pose_xyt))
+    if not ranked:
         return None
-    _, key, shared = best
-    return AlphaChoice(
-        keyframe=key,
-        view=VirtualView(
+    ranked.sort(key=lambda r: (r[0], r[1]))
+    best = ranked[0][1], ranked[0][2]
+    if evidence is not None:
+        for _, key_k, shared_k, pose_k in ranked:
+            idx = np.flatnonzero(shared_k)
+            ok = evidence(view.landmark_id[idx], pose_k[:2], goal[:2])
+            if int(ok.sum()) >= params.min_features:
+                vouched = np.zeros_like(shared_k)
+                vouched[idx[ok]] = True
+                best = key_k, vouched
+                break
+    key, shared = best
+
+    def part(mask: NDArray[np.bool_]) -> VirtualView:
+        return VirtualView(
             world_T_goal=goal,
-            landmark_id=view.landmark_id[shared],
-            uv_px=view.uv_px[shared],
-            xyz_m=view.xyz_m[shared],
-        ),
-    )
+            landmark_id=view.landmark_id[mask],
+            uv_px=view.uv_px[mask],
+            xyz_m=view.xyz_m[mask],
+        )
+
+    return AlphaChoice(keyframe=key, view=part(shared), others=part(~shared))
 
 
-def view_subgoal(view: VirtualView, *, final: bool) -> SubGoal:
-    """Turn a virtual view into a servo sub-goal (``key`` None)."""
+def view_subgoal(view: VirtualView, *, final: bool, spare: VirtualView | None = None) -> SubGoal:
+    """Turn a virtual view into a servo sub-goal (``key`` None); ``spare``: its spares."""
     return SubGoal(
         world_T_goal=view.world_T_goal,
         landmark_id=view.landmark_id,
         features_world_xy=view.xyz_m[:, :2].copy(),
         key=None,
         final=final,
+        spare_id=np.zeros(0, np.int64) if spare is None else spare.landmark_id,
+        spare_world_xy=np.zeros((0, 2)) if spare is None else spare.xyz_m[:, :2].copy(),
     )
 
 
@@ -272,45 +274,65 @@ def gamma_plan(
     mount: CameraMount,
     world_T_goal: ArrayLike,
     params: VirtualParams,
+    *,
+    evidence: Evidence | None = None,
 ) -> VirtualPlan | None:
     """Plan the servoing to an unmapped goal: alpha directly, else via Gamma intermediates.
 
+    ``evidence`` is passed to :func:`choose_alpha`.
+
+    The Gamma planner steps from the goal towards the nearest keyframe, then (when that
+    line gives no alpha) towards the next nearest, up to ``gamma_lines`` keyframes.
+
     Returns:
-        The plan, or None when even the nearest keyframe's line gives no alpha.
+        The plan, or None when none of those lines gives an alpha.
     """
     goal = np.asarray(world_T_goal, np.float64).reshape(3)
-    direct = choose_alpha(maps, camera, mount, goal, params)
+    direct = choose_alpha(maps, camera, mount, goal, params, evidence=evidence)
     if direct is not None:
         return VirtualPlan(
-            keyframe=direct.keyframe, subgoals=[view_subgoal(direct.view, final=True)], n_gamma=0
+            keyframe=direct.keyframe,
+            subgoals=[view_subgoal(direct.view, final=True, spare=direct.others)],
+            n_gamma=0,
         )
     keys = maps.topo.keys()
     if keys.shape[0] == 0:
         return None
     poses = np.stack([maps.topo.keyframe(int(k)).pose_xyt for k in keys.tolist()])
-    near = poses[int(np.argmin(np.hypot(*(poses[:, :2] - goal[:2]).T)))]
-    dist = float(np.hypot(*(near[:2] - goal[:2])))
-    n = max(1, math.ceil(dist / params.gamma_step_m))
-    dth = float(wrap_angle(near[2] - goal[2]))
-    for i in range(1, n + 1):
-        s = i / n
-        p = np.array(
-            [*(goal[:2] + s * (near[:2] - goal[:2])), float(wrap_angle(goal[2] + s * dth))]
-        )
-        alpha = choose_alpha(maps, camera, mount, p, params)
-        if alpha is None:
-            continue
-        final_view = virtual_view(maps, camera, mount, goal, params)
-        last = final_view if final_view.landmark_id.shape[0] else alpha.view
-        last_goal = VirtualView(
-            world_T_goal=goal, landmark_id=last.landmark_id, uv_px=last.uv_px, xyz_m=last.xyz_m
-        )
-        return VirtualPlan(
-            keyframe=alpha.keyframe,
-            subgoals=[view_subgoal(alpha.view, final=False), view_subgoal(last_goal, final=True)],
-            n_gamma=1,
-        )
-    log.info("no alpha on the line from the goal %s to the nearest keyframe", goal.tolist())
+    order = np.argsort(np.hypot(*(poses[:, :2] - goal[:2]).T), kind="stable")
+    for near in poses[order[: params.gamma_lines]]:
+        dist = float(np.hypot(*(near[:2] - goal[:2])))
+        n = max(1, math.ceil(dist / params.gamma_step_m))
+        dth = float(wrap_angle(near[2] - goal[2]))
+        for i in range(1, n + 1):
+            s = i / n
+            p = np.array(
+                [*(goal[:2] + s * (near[:2] - goal[:2])), float(wrap_angle(goal[2] + s * dth))]
+            )
+            alpha = choose_alpha(maps, camera, mount, p, params, evidence=evidence)
+            if alpha is None:
+                continue
+            final_view = virtual_view(maps, camera, mount, goal, params)
+            last = final_view if final_view.landmark_id.shape[0] else alpha.view
+            last_goal = VirtualView(
+                world_T_goal=goal,
+                landmark_id=last.landmark_id,
+                uv_px=last.uv_px,
+                xyz_m=last.xyz_m,
+            )
+            return VirtualPlan(
+                keyframe=alpha.keyframe,
+                subgoals=[
+                    view_subgoal(alpha.view, final=False, spare=alpha.others),
+                    view_subgoal(last_goal, final=True),
+                ],
+                n_gamma=1,
+            )
+    log.info(
+        "no alpha on the lines from the goal %s to its %d nearest keyframes",
+        goal.tolist(),
+        params.gamma_lines,
+    )
     return None
 
 

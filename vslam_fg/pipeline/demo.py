@@ -45,6 +45,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from vslam_fg.control.route import SubGoal, nearest_keyframe
 from vslam_fg.control.virtual import gamma_plan, virtual_image, virtual_view
+from vslam_fg.control.visibility import MapEvidence
 from vslam_fg.errors import ConfigError
 from vslam_fg.geometry.se2 import between, compose
 from vslam_fg.io.records import Dataset, Trajectory
@@ -375,7 +376,11 @@ def drive_goals_recorded(
     for goal in goals:
         alpha_id, virtual_id = empty, empty
         if goal.key is None:
-            plan = gamma_plan(maps, robot.camera, robot.mount, goal.world_T_goal, p.virtual)
+            # the alpha navigation will use (same occlusion evidence as navigate_goals)
+            evidence = MapEvidence(maps, p.evidence) if p.occlusion_evidence else None
+            plan = gamma_plan(
+                maps, robot.camera, robot.mount, goal.world_T_goal, p.virtual, evidence=evidence
+            )
             if plan is not None:
                 alpha_id = plan.subgoals[0].landmark_id.copy()
             vv = virtual_view(maps, robot.camera, robot.mount, goal.world_T_goal, p.virtual)

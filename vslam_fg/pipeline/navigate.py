@@ -56,6 +56,7 @@ from vslam_fg.control.route import (
 )
 from vslam_fg.control.shortest import shortest_fov_path_length
 from vslam_fg.control.virtual import VirtualParams, add_goal_node, gamma_plan
+from vslam_fg.control.visibility import Evidence, EvidenceParams, MapEvidence
 from vslam_fg.errors import ConfigError, VslamError
 from vslam_fg.estimation.base import Estimator, PixelObservations
 from vslam_fg.eval.metrics import interpolate_poses
@@ -112,6 +113,10 @@ class NavParams:
         rescue: when a sub-goal has no FOV-feasible plan, replace it by a feature subset or
             a step-back pose from which a plan exists
             (:func:`vslam_fg.control.route.rescue_subgoals`) before the nominal fallback.
+        occlusion_evidence: keep on a leg only features the map vouches for all along it
+            (:class:`vslam_fg.control.visibility.MapEvidence`); the rescue falls back to
+            unvouched features only when no vouched set has a plan.
+        evidence: thresholds of that visibility rule.
         virtual: virtual-image parameters.
     """
 
@@ -136,6 +141,8 @@ class NavParams:
     max_goal_features: int = 12
     view_margin_deg: float = 1.5
     rescue: bool = True
+    occlusion_evidence: bool = True
+    evidence: EvidenceParams = field(default_factory=EvidenceParams)
     virtual: VirtualParams = field(default_factory=VirtualParams)
 
     def __post_init__(self) -> None:
@@ -335,6 +342,8 @@ class DriveResult:
         n_legs_done: sub-goals reached.
         min_features_final: fewest final-goal features observed per image on the final leg
             after they were first all in the field of view (-1 if never).
+        min_image_features_final: the same for the goal image's features (the servoed ones
+            and the image's spare ones).
         min_features_any: the same over every leg.
         fov_violations: images in which, after acquisition, a current goal feature was outside
             ``|beta| <= Delta`` as seen from the true pose (final leg).
@@ -353,6 +362,7 @@ class DriveResult:
     n_switches: int
     n_legs_done: int
     min_features_final: int
+    min_image_features_final: int
     min_features_any: int
     fov_violations: int
     n_dropped: int
@@ -418,6 +428,7 @@ def drive_route(
     refused_s = 0.0
     status = "time_limit"
     min_final = -1
+    min_image = -1
     min_any = -1
     violations = 0
     n_dropped = 0
@@ -474,6 +485,8 @@ def drive_route(
             min_any = n_seen if min_any < 0 else min(min_any, n_seen)
             if final_leg:
                 min_final = n_seen if min_final < 0 else min(min_final, n_seen)
+                n_img = n_seen + int(np.isin(goal.spare_id, obs.track_id).sum())
+                min_image = n_img if min_image < 0 else min(min_image, n_img)
                 violations += int(not bool(np.all(inside)))
         if goal.key is None and goal.landmark_id.shape[0] > params.min_features:
             # virtual goal: features predicted well inside the view but not seen are occluded
@@ -502,6 +515,7 @@ def drive_route(
         n_switches=follower.n_switches,
         n_legs_done=follower.index + int(status == "reached"),
         min_features_final=min_final,
+        min_image_features_final=min_image,
         min_features_any=min_any,
         fov_violations=violations,
         n_dropped=n_dropped,
@@ -537,6 +551,7 @@ def plan_goal(
     params: NavParams,
     *,
     start_ids: ArrayLike | None = None,
+    evidence: Evidence | None = None,
 ) -> tuple[list[SubGoal], dict[str, Any]]:
     """Return the sub-goals that lead from the estimated pose to a goal, and plan facts.
 
@@ -553,6 +568,7 @@ def plan_goal(
         goal: the goal.
         params: navigation parameters.
         start_ids: ids of the robot's last image (None: unknown).
+        evidence: occlusion test of the legs' features (None: none).
 
     When the map joins no route from the nearest keyframe to the goal (or to D), the robot
     servos directly to that node (one planner leg; ``info["no_route"]``).
@@ -560,11 +576,23 @@ def plan_goal(
     Raises:
         ConfigError: no alpha and no Gamma plan for an unmapped goal.
     """
-    start = nearest_keyframe(maps, world_T_robot_est, heading_weight_m=0.5)
+    start = nearest_keyframe(
+        maps,
+        world_T_robot_est,
+        heading_weight_m=0.5,
+        linked_only=True,
+        min_mapped=params.min_features,
+    )
     info: dict[str, Any] = {"start_keyframe": start}
     delta = fov_half_angle_rad(robot.camera, math.radians(params.fov_margin_deg))
     lim = delta - math.radians(params.view_margin_deg)
     clearance = HybridParams().planner.clearance_m
+    # every mapped landmark, for legs split into a drive and a turn (occlusion evidence)
+    pool = SubGoal(
+        world_T_goal=np.zeros(3),
+        landmark_id=maps.features.ids.astype(np.int64),
+        features_world_xy=maps.features.xyz_m[:, :2].astype(np.float64),
+    )
 
     def legs(cands: list[SubGoal]) -> list[SubGoal]:
         return select_legs(
@@ -577,6 +605,8 @@ def plan_goal(
             min_features=params.min_features,
             max_features=params.max_goal_features,
             max_leg_m=params.max_leg_m,
+            evidence=evidence,
+            pool=pool,
         )
 
     def route(target: int) -> list[SubGoal]:
@@ -599,7 +629,9 @@ def plan_goal(
         out = legs(route(goal.key))
         info["route_nodes"] = [s.key for s in out]
         return out, info
-    plan = gamma_plan(maps, robot.camera, robot.mount, goal.world_T_goal, params.virtual)
+    plan = gamma_plan(
+        maps, robot.camera, robot.mount, goal.world_T_goal, params.virtual, evidence=evidence
+    )
     if plan is None:
         raise ConfigError(f"no virtual image with >= 4 features for goal {goal.world_T_goal}")
     info.update(keyframe_d=plan.keyframe, n_gamma=plan.n_gamma)
@@ -648,6 +680,7 @@ def goal_record(
         "n_legs": len(subgoals),
         "time_s": res.duration_s,
         "min_goal_features_in_view": res.min_features_final,
+        "min_goal_image_features_in_view": res.min_image_features_final,
         "min_features_in_view_any_leg": res.min_features_any,
         "fov_violations": res.fov_violations,
         "n_switches": res.n_switches,
@@ -711,8 +744,12 @@ def navigate_goals(
     records: list[dict[str, Any]] = []
     for i, goal in enumerate(goals):
         start_true = sim.pose_xyt.copy()
+        # a fresh snapshot: reached unmapped goals add keyframes
+        evidence = MapEvidence(maps, p.evidence) if p.occlusion_evidence else None
         try:
-            subs, info = plan_goal(maps, robot, est_xyt, goal, p, start_ids=last_ids)
+            subs, info = plan_goal(
+                maps, robot, est_xyt, goal, p, start_ids=last_ids, evidence=evidence
+            )
         except (NoRouteError, ConfigError) as exc:
             log.warning("goal %d: no plan (%s)", i, exc)
             records.append(
@@ -740,6 +777,7 @@ def navigate_goals(
                 rp,
                 min_features=p.min_features,
                 rescue_limit_rad=delta - math.radians(p.view_margin_deg) if p.rescue else None,
+                evidence=evidence,
             )
             left = p.max_duration_s - (sim.t_ns - t_goal0) * 1e-9
             pr = dataclasses.replace(p, max_duration_s=max(left, sim.dt_s))
@@ -752,7 +790,9 @@ def navigate_goals(
             ids = None if res.last_obs is None else res.last_obs.track_id
             log.info("goal %d: %s, re-planning from the estimate (%d)", i, res.status, n_replans)
             try:
-                subs, info2 = plan_goal(maps, robot, res.final_est_xyt, goal, p, start_ids=ids)
+                subs, info2 = plan_goal(
+                    maps, robot, res.final_est_xyt, goal, p, start_ids=ids, evidence=evidence
+                )
             except (NoRouteError, ConfigError):
                 break
             info = {**info, **info2}
@@ -876,12 +916,16 @@ def explore_maps(
     robot_index: int = 0,
     max_seconds: float | None = None,
     progress: Progress | None = None,
+    driver: Literal["explore", "waypoint"] | None = None,
 ) -> tuple[MapSet, dict[int, FloatArray], dict[str, Any]]:
-    """Explore: simulate the scenario's waypoint route, replay it through iSAM2, build the maps.
+    """Explore: simulate the scenario's route, replay it through iSAM2, build the maps.
 
-    The same as ``vslam-fg simulate`` + ``vslam-fg replay --map-out``. Landmarks of outlier
-    tracks (ids ``>= OUTLIER_ID_BASE``, which a re-identifying front end would never match
-    again) are removed from the map.
+    The same as ``vslam-fg simulate [--driver D]`` + ``vslam-fg replay --map-out``. The route
+    is driven by ``driver``: ``"explore"``, the image-based back-and-forth exploration of
+    :mod:`vslam_fg.control.explore` (parallax for the feature estimates, features kept in
+    view), or ``"waypoint"``, the plain waypoint follower; None: the scenario's own setting.
+    Landmarks of outlier tracks (ids ``>= OUTLIER_ID_BASE``, which a re-identifying front end
+    would never match again) are removed from the map.
 
     Returns:
         The maps, each keyframe's groundtruth pose (interpolated at its time), and the report.
@@ -898,7 +942,7 @@ def explore_maps(
     )
     from vslam_fg.sim.simulator import simulate
 
-    ds = simulate(scenario, seed=seed)
+    ds = simulate(scenario, seed=seed, driver=driver)
     rd = ds.robots[scenario.robots[robot_index].name]
     if max_seconds is not None:
         rd = truncate(rd, max_seconds)
@@ -922,6 +966,8 @@ def explore_maps(
     for kf, pose in zip(kfs, kf_poses, strict=True):
         truth[kf.key] = pose
     report["removed_outlier_landmarks"] = int(bad.shape[0])
+    report["driver"] = driver or scenario.robots[robot_index].driver_kind
+    report["exploration_s"] = float(rd.odometry.t_ns[-1] - rd.odometry.t_ns[0]) * 1e-9
     return maps, truth, report
 
 
@@ -960,6 +1006,7 @@ def navigate_job(
     progress: Progress | None = None,
     params: NavParams | None = None,
     explore_seconds: float | None = None,
+    explore_driver: Literal["explore", "waypoint"] = "explore",
 ) -> dict[str, Any]:
     """Explore (or load) a map, drive to each goal, write ``out/navigation.json``.
 
@@ -974,6 +1021,7 @@ def navigate_job(
         progress: called with the fraction done.
         params: navigation parameters.
         explore_seconds: explore only the first seconds of the route.
+        explore_driver: how the exploration drives the route (:func:`explore_maps`).
 
     Returns:
         The content of ``navigation.json``.
@@ -989,7 +1037,9 @@ def navigate_job(
     report: dict[str, Any] = {}
     if explore:
         sub = None if progress is None else (lambda f: progress(0.5 * f))
-        maps, truth, report = explore_maps(sc, seed=seed, max_seconds=explore_seconds, progress=sub)
+        maps, truth, report = explore_maps(
+            sc, seed=seed, max_seconds=explore_seconds, progress=sub, driver=explore_driver
+        )
         if map_path is not None:
             save_maps(map_path, maps)
     else:
@@ -1033,6 +1083,11 @@ def summarise(records: list[dict[str, Any]]) -> dict[str, Any]:
         for r in records
         if r.get("min_goal_features_in_view", -1) >= 0
     ]
+    image_feats = [
+        r["min_goal_image_features_in_view"]
+        for r in records
+        if r.get("min_goal_image_features_in_view", -1) >= 0
+    ]
     ratios = [
         r["path_ratio"]
         for r in records
@@ -1051,6 +1106,9 @@ def summarise(records: list[dict[str, Any]]) -> dict[str, Any]:
         "final_heading_error_median_deg": q(head, 50),
         "final_heading_error_p95_deg": q(head, 95),
         "min_goal_features_in_view": min(feats) if feats else None,
+        "n_goals_below_4_goal_features": sum(1 for f in feats if f < 4),
+        "min_goal_image_features_in_view": min(image_feats) if image_feats else None,
+        "n_goals_below_4_goal_image_features": sum(1 for f in image_feats if f < 4),
         "fov_violations": int(sum(r.get("fov_violations", 0) for r in records)),
         "path_ratio_median_single_leg": float(np.median(ratios)) if ratios else None,
         "n_single_leg_reached": len(ratios),
