@@ -72,7 +72,7 @@ from vslam_fg.geometry.se2 import wrap_angle
 from vslam_fg.io.records import Landmarks, RobotData
 from vslam_fg.models.noise import WheelNoise
 from vslam_fg.models.odometry import steps_from_wheel_angles
-from vslam_fg.sim.driver import waypoint_command
+from vslam_fg.sim.driver import RouteProgress, waypoint_command
 from vslam_fg.sim.scenario import DriverParams
 
 FloatArray = NDArray[np.float64]
@@ -335,7 +335,7 @@ def _ramp(target: float, prev: float, max_step: float) -> float:
     return min(max(target, prev - max_step), prev + max_step)
 
 
-class ExploreDriver:
+class ExploreDriver(RouteProgress):
     """Explore along a route in zig-zag back-and-forth strokes; a :class:`Driver`.
 
     Calls ``camera(t_ns, pose_xyt)`` once per camera period (``camera_rate_hz``) and decides
@@ -391,16 +391,6 @@ class ExploreDriver:
         self._start_ids: IntArray | None = None
         self._ids = np.zeros(0, dtype=np.int64)
         self._uv = np.zeros((0, 2))
-
-    @property
-    def done(self) -> bool:
-        """True once every waypoint is reached and the robot is at rest."""
-        return self.index >= len(self.waypoints_xy_m) and self._prev == (0.0, 0.0)
-
-    @property
-    def progress(self) -> float:
-        """Fraction of the waypoints reached, in [0, 1]."""
-        return self.index / max(len(self.waypoints_xy_m), 1)
 
     def _set_phase(self, t_ns: int, phase: Phase, reason: str) -> None:
         self.phase = phase

@@ -419,17 +419,8 @@ def select_legs(
                 chosen = (i, leg)
         if chosen is None:
             log.info("route: no FOV-feasible straight leg to node %d; planner leg", i)
-            leg = acquirable_features(
-                candidates[i],
-                anchor,
-                ids,
-                limit_rad=limit_rad,
-                forward_m=forward_m,
-                clearance_m=clearance_m,
-                max_features=max_features,
-                evidence=evidence,
-            )
-            if leg.landmark_id.shape[0] < min_features and evidence is not None:
+            # features vouched for at both ends first, then any seen at the anchor
+            for ev in (evidence, None) if evidence is not None else (None,):
                 leg = acquirable_features(
                     candidates[i],
                     anchor,
@@ -438,7 +429,10 @@ def select_legs(
                     forward_m=forward_m,
                     clearance_m=clearance_m,
                     max_features=max_features,
+                    evidence=ev,
                 )
+                if leg.landmark_id.shape[0] >= min_features:
+                    break
             if leg.landmark_id.shape[0] < min_features:
                 leg = restrict_to_view(
                     candidates[i],

@@ -87,7 +87,29 @@ def waypoint_command(
     return v, w
 
 
-class WaypointDriver:
+class RouteProgress:
+    """Completion of a route of waypoints, shared by the route drivers.
+
+    Subclasses set ``waypoints_xy_m`` (K, 2), the index of the next waypoint ``index`` and
+    the last command ``_prev``.
+    """
+
+    waypoints_xy_m: FloatArray
+    index: int
+    _prev: tuple[float, float]
+
+    @property
+    def done(self) -> bool:
+        """True once every waypoint is reached and the robot is at rest."""
+        return self.index >= len(self.waypoints_xy_m) and self._prev == (0.0, 0.0)
+
+    @property
+    def progress(self) -> float:
+        """Fraction of the waypoints reached, in [0, 1]."""
+        return self.index / max(len(self.waypoints_xy_m), 1)
+
+
+class WaypointDriver(RouteProgress):
     """Follow a list of waypoints in order, then brake to rest.
 
     A waypoint is reached when the robot comes within ``params.tolerance_m`` of it; the times
@@ -108,16 +130,6 @@ class WaypointDriver:
         self.reached_t_ns: list[int] = []
         self._prev = (0.0, 0.0)
         self._prev_t_ns: int | None = None
-
-    @property
-    def done(self) -> bool:
-        """True once every waypoint is reached and the robot is at rest."""
-        return self.index >= len(self.waypoints_xy_m) and self._prev == (0.0, 0.0)
-
-    @property
-    def progress(self) -> float:
-        """Fraction of the waypoints reached, in [0, 1]."""
-        return self.index / max(len(self.waypoints_xy_m), 1)
 
     def command(self, t_ns: int, pose_xyt: FloatArray) -> tuple[float, float]:
         """Return the command ``(v_mps, w_radps)`` for the true pose at ``t_ns``."""
