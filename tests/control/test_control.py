@@ -230,3 +230,25 @@ def test_switch_bound_of_a_straight_run() -> None:
     assert out.plan_segments == (1,)
     assert out.status == "reached" and max_beta <= params.delta_rad
     assert 1 <= n_sw <= switch_bound(out.plan_segments) == 6
+
+
+def test_alignment_replans_when_the_position_leaves_the_tolerance() -> None:
+    # The robot reaches the goal position and turns in place to the goal heading; meanwhile
+    # its (estimated) position moves 4 cm away (a new fix). Holding the heading forever would
+    # time out; the supervisor replans from there and parks within the tolerance.
+    params = HybridParams()
+    ctl = HybridController(params)
+    feats = FEATS
+    out = ctl.command(np.array([0.005, 0.0, 0.3]), feats, None, dt_s=DT_LOOP_S)
+    assert out.mode.value == "rotate" and ctl.state.aligning
+    p = np.array([-0.04, 0.0, 0.0])  # aligned, 4 cm behind the goal
+    n0 = ctl.state.n_replans
+    for _ in range(int(60.0 / DT_LOOP_S)):
+        out = ctl.command(p, feats, None, dt_s=DT_LOOP_S)
+        if out.done:
+            break
+        p = integrate(p, out.v, out.w, DT_LOOP_S)
+    assert out.status == "reached"
+    assert math.hypot(p[0], p[1]) <= params.pos_tol_m + 1e-9
+    assert abs(p[2]) <= params.heading_tol_rad + 1e-9
+    assert n0 < ctl.state.n_replans <= params.max_replans

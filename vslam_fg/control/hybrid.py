@@ -34,7 +34,9 @@ Switching rules: the plan fixes the sequence ``ROTATE_1, TRACK_1, ..., ROTATE_M,
 ``TRACK_k -> ROTATE_{k+1}`` when ``r <= seg_tol``, ``-> ROTATE (align)`` when the position
 error is below ``pos_tol``, ``done`` when the heading error is below ``heading_tol`` too. A
 segment that stalls or drifts (no progress for ``stall_s`` or ``|y| > max_dev_m``) triggers a
-replan from the current pose, at most ``max_replans`` times; a timeout ends the run.
+replan from the current pose, and so does an alignment that reaches the goal heading while the
+position has left ``pos_tol`` (the estimate moved during the turn); at most ``max_replans``
+replans in all; a timeout ends the run.
 
 What is proven (for the ideal kinematic model, continuous time): the planned path keeps every
 feature within ``Delta - plan_margin`` (see :mod:`vslam_fg.control.planner`); each mode has
@@ -481,6 +483,17 @@ def hybrid_step(
     v, w = 0.0, 0.0
     rot_err: float | None = None  # heading error of a rotation in place, radians
     plan = st.plan
+    if (
+        st.aligning
+        and e > params.pos_tol_m
+        and abs(phi) <= params.heading_tol_rad
+        and st.n_replans < params.max_replans
+    ):
+        # aligned, but the (estimated) position left the tolerance while turning in place
+        # (slip, the camera offset, a new fix): plan again from here instead of holding the
+        # heading forever; bounded by max_replans like every replan
+        st = _replanned(replace(st, aligning=False), pose, feats, params, t)
+        plan = st.plan
     if st.aligning or e <= params.pos_tol_m:
         st = replace(st, aligning=True)
         w = -params.k_rot_per_s * phi
