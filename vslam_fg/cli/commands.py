@@ -73,6 +73,7 @@ def demo(args: argparse.Namespace) -> int:
             out=Path(args.out),
             images_every=args.images_every,
             progress=not args.no_progress,
+            driver=args.driver,
         )
     )
     return 0

@@ -92,6 +92,13 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="K",
         help="render every K-th camera frame, for map thumbnails (default: 15, i.e. 1 Hz)",
     )
+    p.add_argument(
+        "--driver",
+        choices=["explore", "waypoint"],
+        default="explore",
+        help="map the office with the image-based exploration strokes (default) or the "
+        "plain waypoint follower",
+    )
     _add_common(p, out_default="demo_out")
     p.set_defaults(func=_lazy("demo"))
 

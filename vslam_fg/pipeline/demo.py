@@ -38,7 +38,7 @@ from collections.abc import Callable
 from contextlib import AbstractContextManager
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -125,7 +125,12 @@ class DemoParams:
 
 
 def simulate_and_write(
-    scenario: Scenario, seed: int | None, images_every: int | None, out: Path, progress: bool
+    scenario: Scenario,
+    seed: int | None,
+    images_every: int | None,
+    out: Path,
+    progress: bool,
+    driver: Literal["explore", "waypoint"] | None = None,
 ) -> tuple[Dataset, Path]:
     """Simulate, render the listed images (if any) and write the dataset folder.
 
@@ -135,6 +140,8 @@ def simulate_and_write(
         images_every: render every k-th camera frame (None: the scenario's setting).
         out: dataset folder (overwritten).
         progress: show progress bars.
+        driver: how the route is driven (None: the scenario's setting; see
+            :func:`vslam_fg.sim.simulator.simulate`).
 
     Returns:
         The dataset and the folder written.
@@ -144,7 +151,9 @@ def simulate_and_write(
     from vslam_fg.sim.simulator import simulate as run_sim
 
     with progress_bar(f"simulate {scenario.name}", enabled=progress) as bar:
-        dataset = run_sim(scenario, seed=seed, progress=bar, images_every=images_every)
+        dataset = run_sim(
+            scenario, seed=seed, progress=bar, images_every=images_every, driver=driver
+        )
     if not any(r.images is not None for r in dataset.robots.values()):
         return dataset, write_dataset(dataset, out, overwrite=True)
     from vslam_fg.sim.render import render_dataset_images
@@ -664,6 +673,7 @@ def demo_job(
     images_every: int | None = 15,
     progress: bool = False,
     params: DemoParams | None = None,
+    driver: Literal["explore", "waypoint"] | None = "explore",
 ) -> dict[str, Any]:
     """Run the whole demo (module docstring) and return its summary (also ``out/demo.json``).
 
@@ -679,6 +689,9 @@ def demo_job(
         images_every: render every k-th camera frame of the mapping drive (map thumbnails).
         progress: show progress bars.
         params: goals, navigation and animation parameters.
+        driver: how the mapping drive covers the route: ``"explore"``, the image-based
+            back-and-forth exploration (:mod:`vslam_fg.control.explore`), ``"waypoint"``,
+            the plain waypoint follower; None: the scenario's setting.
 
     Returns:
         The summary: paths, estimator scores, goal records and figure checks.
@@ -701,7 +714,9 @@ def demo_job(
     sc = scenario if isinstance(scenario, Scenario) else load_scenario(scenario)
     bars = _bars(progress)
 
-    dataset, ds_path = simulate_and_write(sc, seed, images_every, out / "dataset", progress)
+    dataset, ds_path = simulate_and_write(
+        sc, seed, images_every, out / "dataset", progress, driver=driver
+    )
     overview = save_overview(out / "overview.png", sc.world, dataset)
     walls["simulate_s"] = time.perf_counter() - t0
 
