@@ -2,7 +2,7 @@
 
 Usage (from the repository root)::
 
-    /tmp/venv/bin/python experiments/explore/run.py [--waypoints 3] [--seeds 1 2 3] [--out FILE]
+    python experiments/explore/run.py [--waypoints 3] [--seeds 1 2 3] [--out FILE]
 
 On the first ``--waypoints`` waypoints of the office route, for each seed and both drivers:
 the share of camera frames with >= 4 tracked features, the Sec. II feature EKF run on the

@@ -2,7 +2,7 @@
 
 Usage (from the repository root)::
 
-    /tmp/venv/bin/python experiments/servoing/parking.py [--out FILE] [--n-random N] [--seed S]
+    python experiments/servoing/parking.py [--out FILE] [--n-random N] [--seed S]
 
 Ideal kinematics and a perfect pose (:func:`vslam_fg.control.hybrid.simulate_ideal`), goal at
 the origin with heading 0. Task sets:

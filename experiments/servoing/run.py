@@ -2,7 +2,7 @@
 
 Usage (from the repository root)::
 
-    /tmp/venv/bin/python experiments/servoing/run.py [--n-goals N] [--out FILE] [--pixel-std PX]
+    python experiments/servoing/run.py [--n-goals N] [--out FILE] [--pixel-std PX]
         [--map oracle|explored]
 
 ``--pixel-std 0`` is the noiseless-sensing variant (navigation camera without pixel noise).
