@@ -17,7 +17,8 @@ from vslam_fg.sim.scenario import load_scenario
 from vslam_fg.sim.world import eye_position, line_of_sight
 
 #: share of the (point, landmark) pairs the default rule vouches for that the simulator's
-#: walls and boxes really leave in sight (measured 0.965 on the 120-s office map, seed 0)
+#: walls and boxes really leave in sight (measured 0.962 on the 120-s office map, seed 0;
+#: 0.860 for the 1 m / 1 m rule)
 MIN_PRECISION = 0.95
 
 

@@ -257,24 +257,27 @@ def _short_run() -> SyntheticRun:
     return make_run(1, duration_s=15.0)
 
 
-def test_known_landmark_behind_camera_is_gated(caplog: pytest.LogCaptureFixture) -> None:
-    """Localisation mode; one observation is associated with a landmark behind the camera."""
+def _run_with_landmark_behind() -> tuple[SyntheticRun, Landmarks]:
+    """A short run whose first image also associates a known landmark 2 m behind the camera."""
     run = _short_run()
     behind_id = 999
-    start = run.truth_xyt[0]
-    behind_xy = compose(start, np.array([-2.0, 0.0, 0.0]))[:2]
+    behind_xy = compose(run.truth_xyt[0], np.array([-2.0, 0.0, 0.0]))[:2]
     known = Landmarks(
         id=np.append(run.landmarks.id, behind_id),
         xyz_m=np.vstack([run.landmarks.xyz_m, [behind_xy[0], behind_xy[1], 1.0]]),
     )
     images = list(run.images)
-    first = images[0]
     images[0] = PixelObservations(
-        t_ns=first.t_ns,
-        track_id=np.append(first.track_id, behind_id),
-        uv_px=np.vstack([first.uv_px, [320.0, 200.0]]),
+        t_ns=images[0].t_ns,
+        track_id=np.append(images[0].track_id, behind_id),
+        uv_px=np.vstack([images[0].uv_px, [320.0, 200.0]]),
     )
-    run = replace(run, images=images)
+    return replace(run, images=images), known
+
+
+def test_known_landmark_behind_camera_is_gated(caplog: pytest.LogCaptureFixture) -> None:
+    """Localisation mode; one observation is associated with a landmark behind the camera."""
+    run, known = _run_with_landmark_behind()
     est = make_isam2(run, known_landmarks=known)
     with caplog.at_level(logging.DEBUG, logger="vslam_fg.estimation.graph"):
         feed(est, run)
@@ -288,21 +291,7 @@ def test_known_landmark_behind_camera_is_gated(caplog: pytest.LogCaptureFixture)
 def test_forced_cheirality_exception_rebuilds(caplog: pytest.LogCaptureFixture) -> None:
     """With the depth gate disabled, the behind-camera factor makes ISAM2.update raise
     CheiralityException; the estimator rebuilds, drops that step's landmark part, goes on."""
-    run = _short_run()
-    behind_id = 999
-    start = run.truth_xyt[0]
-    behind_xy = compose(start, np.array([-2.0, 0.0, 0.0]))[:2]
-    known = Landmarks(
-        id=np.append(run.landmarks.id, behind_id),
-        xyz_m=np.vstack([run.landmarks.xyz_m, [behind_xy[0], behind_xy[1], 1.0]]),
-    )
-    images = list(run.images)
-    images[0] = PixelObservations(
-        t_ns=images[0].t_ns,
-        track_id=np.append(images[0].track_id, behind_id),
-        uv_px=np.vstack([images[0].uv_px, [320.0, 200.0]]),
-    )
-    run = replace(run, images=images)
+    run, known = _run_with_landmark_behind()
     est = make_isam2(run, known_landmarks=known)
     est.builder._gate = lambda pose_k, xyz, uv: np.ones(xyz.shape[0], dtype=bool)  # type: ignore[method-assign]
     with caplog.at_level(logging.WARNING):

@@ -133,6 +133,34 @@ def restrict_to_view(
     return _with_features(sub, keep)
 
 
+def _goal_candidates(
+    sub: SubGoal,
+    anchor_xyt: ArrayLike,
+    anchor_ids: ArrayLike | None,
+    *,
+    limit_rad: float,
+    forward_m: float,
+) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, NDArray[np.bool_]]:
+    """Return what the leg tests share: the goal features in the goal frame (N, 2), the anchor
+    in the world (3,) and in the goal frame (3,), the bearings at the goal (N,), and the
+    features in view at the goal (``|beta| <= limit_rad``) and seen at the anchor (N,)."""
+    feats = sub.features_goal_xy()
+    anchor_w = np.asarray(anchor_xyt, np.float64).reshape(3)
+    anchor = between(sub.world_T_goal, anchor_w)
+    beta_g, _ = feature_bearings(np.zeros(3), feats, forward_m)
+    ok = np.abs(beta_g) <= limit_rad
+    if anchor_ids is not None:
+        ok &= np.isin(sub.landmark_id, np.asarray(anchor_ids, np.int64))
+    return feats, anchor_w, anchor, beta_g, ok
+
+
+def _most_central(sub: SubGoal, idx: IntArray, beta_g: FloatArray, max_features: int) -> SubGoal:
+    """Return ``sub`` restricted to at most ``max_features`` of the features ``idx``, the
+    most central at the goal (smallest ``|beta_g|``) first; the others become spares."""
+    order = idx[np.argsort(np.abs(beta_g[idx]), kind="stable")][:max_features]
+    return _with_features(sub, np.sort(order))
+
+
 def leg_features(
     sub: SubGoal,
     anchor_xyt: ArrayLike,
@@ -169,13 +197,9 @@ def leg_features(
     Returns:
         The goal restricted to those features (possibly none).
     """
-    feats = sub.features_goal_xy()
-    anchor_w = np.asarray(anchor_xyt, np.float64).reshape(3)
-    anchor = between(sub.world_T_goal, anchor_w)
-    beta_g, _ = feature_bearings(np.zeros(3), feats, forward_m)
-    ok = np.abs(beta_g) <= limit_rad
-    if anchor_ids is not None:
-        ok &= np.isin(sub.landmark_id, np.asarray(anchor_ids, np.int64))
+    feats, anchor_w, anchor, beta_g, ok = _goal_candidates(
+        sub, anchor_xyt, anchor_ids, limit_rad=limit_rad, forward_m=forward_m
+    )
     if evidence is not None and bool(np.any(ok)):
         idx = np.flatnonzero(ok)
         ok[idx] = evidence(sub.landmark_id[idx], anchor_w[:2], sub.world_T_goal[:2])
@@ -200,10 +224,7 @@ def leg_features(
             if int(good.sum()) > int(best.sum()):
                 best = good
         ok = best
-    idx = np.flatnonzero(ok)
-    order = idx[np.argsort(np.abs(beta_g[idx]), kind="stable")][:max_features]
-    keep = np.sort(order)
-    return _with_features(sub, keep)
+    return _most_central(sub, np.flatnonzero(ok), beta_g, max_features)
 
 
 def acquirable_features(
@@ -227,13 +248,9 @@ def acquirable_features(
     ``evidence``, only features the map vouches for at both ends are kept (the planned path
     between them is not known here).
     """
-    feats = sub.features_goal_xy()
-    anchor_w = np.asarray(anchor_xyt, np.float64).reshape(3)
-    anchor = between(sub.world_T_goal, anchor_w)
-    beta_g, _ = feature_bearings(np.zeros(3), feats, forward_m)
-    ok = np.abs(beta_g) <= limit_rad
-    if anchor_ids is not None:
-        ok &= np.isin(sub.landmark_id, np.asarray(anchor_ids, np.int64))
+    feats, anchor_w, anchor, beta_g, ok = _goal_candidates(
+        sub, anchor_xyt, anchor_ids, limit_rad=limit_rad, forward_m=forward_m
+    )
     if evidence is not None and bool(np.any(ok)):
         idx = np.flatnonzero(ok)
         ids = sub.landmark_id[idx]
@@ -250,9 +267,7 @@ def acquirable_features(
         d = np.abs(wrap_angle(ang[None, :] - ang[:, None] - limit_rad)) <= limit_rad
         best = int(np.argmax(d.sum(axis=1)))
         keep = idx[d[best]]
-        order = keep[np.argsort(np.abs(beta_g[keep]), kind="stable")][:max_features]
-        keep = np.sort(order)
-    return _with_features(sub, keep)
+    return _most_central(sub, keep, beta_g, max_features)
 
 
 def turn_at_goal(
@@ -287,15 +302,14 @@ def turn_at_goal(
     """
     anchor = np.asarray(anchor_xyt, np.float64).reshape(3)
     goal_xy = sub.world_T_goal[:2]
-    gi = np.flatnonzero(evidence(sub.landmark_id, goal_xy, goal_xy))
-    beta_g, _ = feature_bearings(np.zeros(3), sub.features_goal_xy()[gi], forward_m)
-    inside = np.abs(beta_g) <= limit_rad
-    gi, beta_g = gi[inside], beta_g[inside]
+    _, _, _, beta_g, inside = _goal_candidates(
+        sub, anchor, None, limit_rad=limit_rad, forward_m=forward_m
+    )
+    gi = np.flatnonzero(inside & evidence(sub.landmark_id, goal_xy, goal_xy))
     # the goal image may hold fewer than min_features usable ones: the turn keeps what it has
     if gi.shape[0] < min(min_features, 2):
         return None
-    gi = gi[np.argsort(np.abs(beta_g), kind="stable")][:max_features]
-    final = _with_features(sub, np.sort(gi))
+    final = _most_central(sub, gi, beta_g, max_features)
     ids, first = np.unique(
         np.concatenate([pool.landmark_id, pool.spare_id, sub.landmark_id, sub.spare_id]),
         return_index=True,

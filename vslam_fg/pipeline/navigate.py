@@ -370,11 +370,11 @@ class DriveResult:
     legs: list[dict[str, Any]] = field(default_factory=list)
 
 
-def _feed(estimator: Estimator, sim: SimRobot, known: set[int]) -> PixelObservations | None:
+def _feed(estimator: Estimator, sim: SimRobot, known: IntArray) -> PixelObservations | None:
     if not sim.camera_due():
         return None
     obs = sim.observe()
-    sel = np.array([int(i) in known for i in obs.track_id.tolist()], dtype=bool).reshape(-1)
+    sel = np.isin(obs.track_id, known)
     mapped = PixelObservations(t_ns=obs.t_ns, track_id=obs.track_id[sel], uv_px=obs.uv_px[sel])
     estimator.add_observations(mapped)
     return mapped
@@ -404,7 +404,7 @@ def drive_route(
     sim: SimRobot,
     estimator: Estimator,
     follower: RouteFollower,
-    known_ids: set[int],
+    known_ids: IntArray,
     params: NavParams,
     *,
     delta_rad: float,
@@ -734,7 +734,7 @@ def navigate_goals(
     rp = route_params(robot, p)
     delta = rp.final.delta_rad
     known = map_landmarks(maps)
-    known_ids = {int(i) for i in known.id.tolist()}
+    known_ids = np.asarray(known.id, np.int64)
     pix = None if p.pixel_std_px is None else PixelNoise(std_px=p.pixel_std_px)
     if sim is None:
         sim = SimRobot(scenario, robot, start_xyt, rng.spawn(1)[0], pixel_noise=pix)
