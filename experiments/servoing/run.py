@@ -35,6 +35,7 @@ from vslam_fg.pipeline.navigate import (
     GoalSpec,
     NavParams,
     explore_maps,
+    goal_image_features,
     navigate_goals,
     oracle_maps,
     summarise,
@@ -43,15 +44,20 @@ from vslam_fg.sim.scenario import load_scenario
 from vslam_fg.sim.world import visible
 
 HERE = Path(__file__).resolve().parent
+#: a goal image with this many usable mapped features has a margin of 2 over the 4 needed
+MARGIN_USABLE = 6
 
 
-def pick_goals(maps, truth, cfg, rng, start_key):  # type: ignore[no-untyped-def]
+def pick_goals(maps, truth, cfg, rng, start_key, robot, nav):  # type: ignore[no-untyped-def]
+    """Draw chained goals; a draw whose goal image (keyframe or virtual) holds fewer than 4
+    usable mapped features (``goal_image_features``, the robot's own map-side test) is not a
+    reachable servo goal and is drawn again; returns the goals and the number of redraws."""
     goals = []
+    n_redrawn = 0
     cur = start_key
     keys = maps.topo.keys()
-    # a goal image must show >= 4 mapped landmarks (the eq. 2-3 minimum) to be a servo goal
     keys = keys[[n_mapped(maps, int(k)) >= 4 for k in keys.tolist()]]
-    for _ in range(int(cfg["n_goals"])):
+    while len(goals) < int(cfg["n_goals"]):
         cand = []
         for k in keys.tolist():
             if k == cur:
@@ -68,14 +74,18 @@ def pick_goals(maps, truth, cfg, rng, start_key):  # type: ignore[no-untyped-def
         k = int(rng.choice(cand))
         pose = maps.topo.keyframe(k).pose_xyt.copy()
         if rng.random() < cfg["mapped_fraction"]:
-            goals.append(GoalSpec(world_T_goal=pose, key=k, true_xyt=truth[k]))
+            goal = GoalSpec(world_T_goal=pose, key=k, true_xyt=truth[k])
         else:
             off = rng.uniform(-1, 1) * cfg["virtual_offset_m"]
             turn = math.radians(rng.uniform(-1, 1) * cfg["virtual_turn_deg"])
             g = pose + np.array([-off * math.sin(pose[2]), off * math.cos(pose[2]), turn])
-            goals.append(GoalSpec(world_T_goal=g, key=None, true_xyt=g))
+            goal = GoalSpec(world_T_goal=g, key=None, true_xyt=g)
+        if goal_image_features(maps, robot, goal, nav).shape[0] < nav.min_features:
+            n_redrawn += 1
+            continue
+        goals.append(goal)
         cur = k
-    return goals
+    return goals, n_redrawn
 
 
 def main() -> None:
@@ -111,11 +121,11 @@ def main() -> None:
         maps, truth = oracle_maps(sc, seed=seed)
     rng = np.random.default_rng(seed)
     start_key = int(maps.topo.keys()[0])
-    goals = pick_goals(maps, truth, cfg, rng, start_key)
+    robot = sc.robots[0]
+    goals, n_redrawn = pick_goals(maps, truth, cfg, rng, start_key, robot, nav)
     start = maps.topo.keyframe(start_key).pose_xyt
     # groundtruth side: how many mapped landmarks the camera really sees at each goal pose
     # (a goal showing fewer than 4 cannot keep 4 goal features in view, whatever the control)
-    robot = sc.robots[0]
     row = {int(f): i for i, f in enumerate(sc.world.feature_id.tolist())}
     mapped_rows = [row[int(i)] for i in maps.features.ids.tolist() if int(i) in row]
     n_true = [
@@ -133,10 +143,15 @@ def main() -> None:
         "seed": seed,
         "git": git,
         "wall_s": time.perf_counter() - t0,
+        "n_goal_draws_redrawn": n_redrawn,
         "summary": summarise(records),
         "summary_mapped": summarise([r for r in records if r.get("mapped")]),
         "summary_unmapped": summarise([r for r in records if not r.get("mapped")]),
         "summary_goals_showing_4": summarise(shows4),
+        # goals whose map-predicted image holds a margin over the 4 needed (>= 6 usable)
+        "summary_goals_usable_6": summarise(
+            [r for r in records if r.get("n_goal_image_usable", 0) >= MARGIN_USABLE]
+        ),
         "goals": records,
     }
     Path(args.out).write_text(json.dumps(doc, indent=2, default=float) + "\n")

@@ -13,6 +13,7 @@ from vslam_fg.control.virtual import (
     choose_alpha,
     covisible_mask,
     gamma_plan,
+    usable_mask,
     virtual_image,
     virtual_view,
 )
@@ -101,6 +102,36 @@ def test_alpha_and_new_node(arena: tuple[Scenario, MapSet]) -> None:
     )
     assert len(maps.topo) == n0 + 1 and key in maps.topo
     assert maps.topo.route(key, alpha.keyframe)[-1] == alpha.keyframe
+
+
+def test_alpha_holds_only_features_within_the_usable_limit(
+    arena: tuple[Scenario, MapSet],
+) -> None:
+    sc, maps = arena
+    cam, mount = sc.robots[0].camera, sc.robots[0].mount
+    params = VirtualParams()
+    lim = math.radians(12.0)
+    n_tried = n_bordered = 0
+    for kf in list(maps.topo.keyframes())[::5]:
+        goal = kf.pose_xyt + np.array([0.0, 0.15, 0.1])
+        free = choose_alpha(maps, cam, mount, goal, params)
+        held = choose_alpha(maps, cam, mount, goal, params, limit_rad=lim)
+        if held is None:
+            continue
+        n_tried += 1
+        # known answer from the virtual pixels: |beta| = atan(|u - cx| / fx) at the goal
+        beta = np.arctan(np.abs(held.view.uv_px[:, 0] - cam.cx_px) / cam.fx_px)
+        assert float(beta.max()) <= lim + 1e-9
+        assert held.view.landmark_id.shape[0] >= params.min_features
+        assert free is not None
+        b_free = np.arctan(np.abs(free.view.uv_px[:, 0] - cam.cx_px) / cam.fx_px)
+        n_bordered += int(bool(np.any(b_free > lim)))
+        # the preferred alpha size is honoured whenever some keyframe offers it
+        view = virtual_view(maps, cam, mount, goal, params)
+        usable = view.landmark_id[usable_mask(view, mount, lim)]
+        offered = max(int(np.isin(usable, k.landmark_id).sum()) for k in maps.topo.keyframes())
+        assert held.view.landmark_id.shape[0] >= min(params.alpha_target, offered)
+    assert n_tried >= 5 and n_bordered >= 1
 
 
 #: share of the virtually visible features that the simulator really shows at unmapped goals

@@ -37,11 +37,12 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from vslam_fg.control.fov import feature_bearings
 from vslam_fg.control.route import SubGoal
 from vslam_fg.control.visibility import Evidence, EvidenceParams, MapEvidence
 from vslam_fg.errors import ConfigError
 from vslam_fg.geometry.camera import CameraMount, PinholeCamera, in_view, project, world_to_camera
-from vslam_fg.geometry.se2 import between, wrap_angle
+from vslam_fg.geometry.se2 import between, inverse, transform_points, wrap_angle
 from vslam_fg.maps.mapset import MapSet
 
 log = logging.getLogger(__name__)
@@ -62,6 +63,9 @@ class VirtualParams:
         heading_weight_m: metres-equivalent of one radian when ranking keyframes.
         gamma_step_m: step of the Gamma planner along the line to the nearest keyframe, metres.
         gamma_lines: the Gamma planner tries the lines to this many nearest keyframes.
+        alpha_target: preferred size of alpha: D is the closest keyframe that leaves at
+            least this many features, else the closest that leaves ``min_features`` (a
+            margin for features the map wrongly vouches for, e.g. seen at grazing incidence).
     """
 
     evidence: EvidenceParams = field(default_factory=EvidenceParams)
@@ -70,6 +74,7 @@ class VirtualParams:
     heading_weight_m: float = 0.5
     gamma_step_m: float = 0.25
     gamma_lines: int = 5
+    alpha_target: int = 6
 
     def __post_init__(self) -> None:
         for name in ("gamma_step_m",):
@@ -79,6 +84,10 @@ class VirtualParams:
             raise ConfigError(f"min_features must be >= 1, got {self.min_features}")
         if self.gamma_lines < 1:
             raise ConfigError(f"gamma_lines must be >= 1, got {self.gamma_lines}")
+        if self.alpha_target < self.min_features:
+            raise ConfigError(
+                f"alpha_target ({self.alpha_target}) must be >= min_features ({self.min_features})"
+            )
 
 
 def virtual_image(
@@ -192,6 +201,7 @@ def choose_alpha(
     params: VirtualParams,
     *,
     evidence: Evidence | None = None,
+    limit_rad: float | None = None,
 ) -> AlphaChoice | None:
     """Choose alpha (>= ``min_features`` virtually visible features) and the keyframe D.
 
@@ -199,16 +209,20 @@ def choose_alpha(
     virtually visible landmarks; alpha is their intersection. With ``evidence`` (occlusion
     along the straight drive D -> goal, :class:`vslam_fg.control.visibility.MapEvidence`),
     alpha keeps only the shared features vouched for all along it, and D is the closest
-    keyframe for which that leaves ``min_features``; when none does, the rule without
-    ``evidence`` decides. None when no keyframe qualifies.
+    keyframe for which that leaves ``alpha_target`` features, else ``min_features``; when
+    none does, the rule without ``evidence`` decides. With ``limit_rad`` (the controller's
+    usable half FOV), only features within that bearing at the goal can be in alpha: one
+    nearer the image border is in the virtual image but no path holds it in view to the end
+    (it stays a spare). None when no keyframe qualifies.
     """
     view = virtual_view(maps, camera, mount, world_T_goal, params)
-    if view.landmark_id.shape[0] < params.min_features:
+    usable = usable_mask(view, mount, limit_rad)
+    if int(usable.sum()) < params.min_features:
         return None
     goal = view.world_T_goal
     ranked: list[tuple[float, int, NDArray[np.bool_], FloatArray]] = []
     for kf in maps.topo.keyframes():
-        shared = np.isin(view.landmark_id, kf.landmark_id)
+        shared = np.isin(view.landmark_id, kf.landmark_id) & usable
         if int(shared.sum()) < params.min_features:
             continue
         rel = between(goal, kf.pose_xyt)
@@ -217,15 +231,20 @@ def choose_alpha(
     if not ranked:
         return None
     ranked.sort(key=lambda r: (r[0], r[1]))
-    best = ranked[0][1], ranked[0][2]
+    first = next((r for r in ranked if int(r[2].sum()) >= params.alpha_target), ranked[0])
+    best = first[1], first[2]
     if evidence is not None:
+        vouched_sets: list[tuple[int, NDArray[np.bool_]]] = []
         for _, key_k, shared_k, pose_k in ranked:
             idx = np.flatnonzero(shared_k)
             ok = evidence(view.landmark_id[idx], pose_k[:2], goal[:2])
-            if int(ok.sum()) >= params.min_features:
-                vouched = np.zeros_like(shared_k)
-                vouched[idx[ok]] = True
-                best = key_k, vouched
+            vouched = np.zeros_like(shared_k)
+            vouched[idx[ok]] = True
+            vouched_sets.append((key_k, vouched))
+        for need in (params.alpha_target, params.min_features):
+            hit = next((kv for kv in vouched_sets if int(kv[1].sum()) >= need), None)
+            if hit is not None:
+                best = hit
                 break
     key, shared = best
 
@@ -238,6 +257,25 @@ def choose_alpha(
         )
 
     return AlphaChoice(keyframe=key, view=part(shared), others=part(~shared))
+
+
+def usable_mask(view: VirtualView, mount: CameraMount, limit_rad: float | None) -> BoolArray:
+    """Tell which features of a virtual view lie within ``limit_rad`` of the camera axis.
+
+    Args:
+        view: the virtual view (its goal pose and landmark positions).
+        mount: camera mount (the bearing is taken from the camera centre, ``forward_m``
+            ahead of the axle).
+        limit_rad: bearing limit, radians; None: every feature of the view.
+
+    Returns:
+        (N,) booleans.
+    """
+    if limit_rad is None:
+        return np.ones(view.landmark_id.shape[0], dtype=np.bool_)
+    rel = transform_points(inverse(view.world_T_goal), view.xyz_m[:, :2])
+    beta, _ = feature_bearings(np.zeros(3), rel, mount.forward_m)
+    return np.asarray(np.abs(beta) <= limit_rad, dtype=np.bool_)
 
 
 def view_subgoal(view: VirtualView, *, final: bool, spare: VirtualView | None = None) -> SubGoal:
@@ -276,10 +314,11 @@ def gamma_plan(
     params: VirtualParams,
     *,
     evidence: Evidence | None = None,
+    limit_rad: float | None = None,
 ) -> VirtualPlan | None:
     """Plan the servoing to an unmapped goal: alpha directly, else via Gamma intermediates.
 
-    ``evidence`` is passed to :func:`choose_alpha`.
+    ``evidence`` and ``limit_rad`` are passed to :func:`choose_alpha`.
 
     The Gamma planner steps from the goal towards the nearest keyframe, then (when that
     line gives no alpha) towards the next nearest, up to ``gamma_lines`` keyframes.
@@ -288,7 +327,7 @@ def gamma_plan(
         The plan, or None when none of those lines gives an alpha.
     """
     goal = np.asarray(world_T_goal, np.float64).reshape(3)
-    direct = choose_alpha(maps, camera, mount, goal, params, evidence=evidence)
+    direct = choose_alpha(maps, camera, mount, goal, params, evidence=evidence, limit_rad=limit_rad)
     if direct is not None:
         return VirtualPlan(
             keyframe=direct.keyframe,
@@ -309,7 +348,9 @@ def gamma_plan(
             p = np.array(
                 [*(goal[:2] + s * (near[:2] - goal[:2])), float(wrap_angle(goal[2] + s * dth))]
             )
-            alpha = choose_alpha(maps, camera, mount, p, params, evidence=evidence)
+            alpha = choose_alpha(
+                maps, camera, mount, p, params, evidence=evidence, limit_rad=limit_rad
+            )
             if alpha is None:
                 continue
             final_view = virtual_view(maps, camera, mount, goal, params)

@@ -57,6 +57,7 @@ from vslam_fg.pipeline.navigate import (
     GoalSpec,
     NavParams,
     SimRobot,
+    goal_limit_rad,
     navigate_goals,
     plan_goal,
 )
@@ -388,7 +389,13 @@ def drive_goals_recorded(
             # the alpha navigation will use (same occlusion evidence as navigate_goals)
             evidence = MapEvidence(maps, p.evidence) if p.occlusion_evidence else None
             plan = gamma_plan(
-                maps, robot.camera, robot.mount, goal.world_T_goal, p.virtual, evidence=evidence
+                maps,
+                robot.camera,
+                robot.mount,
+                goal.world_T_goal,
+                p.virtual,
+                evidence=evidence,
+                limit_rad=goal_limit_rad(robot, p),
             )
             if plan is not None:
                 alpha_id = plan.subgoals[0].landmark_id.copy()

@@ -55,7 +55,13 @@ from vslam_fg.control.route import (
     select_legs,
 )
 from vslam_fg.control.shortest import shortest_fov_path_length
-from vslam_fg.control.virtual import VirtualParams, add_goal_node, gamma_plan
+from vslam_fg.control.virtual import (
+    VirtualParams,
+    add_goal_node,
+    gamma_plan,
+    usable_mask,
+    virtual_view,
+)
 from vslam_fg.control.visibility import Evidence, EvidenceParams, MapEvidence
 from vslam_fg.errors import ConfigError, VslamError
 from vslam_fg.estimation.base import Estimator, PixelObservations
@@ -187,6 +193,50 @@ def route_params(robot: RobotConfig, params: NavParams) -> RouteParams:
             heading_tol_rad=math.radians(params.intermediate_heading_tol_deg),
         ),
     )
+
+
+def goal_limit_rad(robot: RobotConfig, params: NavParams) -> float:
+    """Return the bearing within which goal features must lie at the goal, radians.
+
+    The controller's half FOV ``Delta`` (the camera's minus ``fov_margin_deg``) minus
+    ``view_margin_deg``: a feature nearer the border is in the image but no path can be
+    relied on to hold it in view to the end.
+    """
+    delta = fov_half_angle_rad(robot.camera, math.radians(params.fov_margin_deg))
+    return delta - math.radians(params.view_margin_deg)
+
+
+def goal_image_features(
+    maps: MapSet,
+    robot: RobotConfig,
+    goal: GoalSpec,
+    params: NavParams,
+) -> IntArray:
+    """Return the goal image's usable features, as the robot sees them in its map.
+
+    A mapped goal: the mapped landmarks of its keyframe; an unmapped goal: its virtual image
+    (:func:`vslam_fg.control.virtual.virtual_view`, the map's occlusion evidence at the goal);
+    both restricted to features within :func:`goal_limit_rad` at the goal. With fewer than
+    ``min_features`` of them the goal is not servoable with that many features in view
+    (eq. 2-3 needs 4): navigation still tries, and says so.
+
+    Args:
+        maps: the maps.
+        robot: the robot (camera, mount).
+        goal: the goal.
+        params: navigation parameters.
+
+    Returns:
+        (K,) landmark ids.
+    """
+    lim = goal_limit_rad(robot, params)
+    if goal.key is not None:
+        sub = keyframe_subgoal(maps, goal.key, final=True)
+        ids, xy = sub.landmark_id, sub.features_goal_xy()
+        beta, _ = feature_bearings(np.zeros(3), xy, robot.mount.forward_m)
+        return ids[np.abs(beta) <= lim]
+    view = virtual_view(maps, robot.camera, robot.mount, goal.world_T_goal, params.virtual)
+    return view.landmark_id[usable_mask(view, robot.mount, lim)]
 
 
 # --------------------------------------------------------------------------- true robot
@@ -343,7 +393,8 @@ class DriveResult:
         min_features_final: fewest final-goal features observed per image on the final leg
             after they were first all in the field of view (-1 if never).
         min_image_features_final: the same for the goal image's features (the servoed ones
-            and the image's spare ones).
+            and the image's spare ones, as the final leg began: features dropped as
+            occluded still count when seen).
         min_features_any: the same over every leg.
         fov_violations: images in which, after acquisition, a current goal feature was outside
             ``|beta| <= Delta`` as seen from the true pose (final leg).
@@ -440,6 +491,8 @@ def drive_route(
     est = estimator.pose()
     legs: list[dict[str, Any]] = []
     leg = _open_leg(follower, sim.t_ns)
+    # the goal image's features as the leg began (servoed and spare; drops do not shrink it)
+    image_ids = np.union1d(follower.current.landmark_id, follower.current.spare_id)
     for _ in range(max_steps):
         est = estimator.pose()
         cmd = follower.command(est.mean_xyt, est.cov, dt_s=dt)
@@ -448,6 +501,7 @@ def drive_route(
                 leg["no_plan"] = True
             legs.append(_close_leg(leg, "rescued" if cmd.rescued else "reached", sim.t_ns))
             leg = _open_leg(follower, sim.t_ns)
+            image_ids = np.union1d(follower.current.landmark_id, follower.current.spare_id)
         cst = follower.controller.state
         if cst.planned and cst.plan is None:
             leg["no_plan"] = True
@@ -485,7 +539,7 @@ def drive_route(
             min_any = n_seen if min_any < 0 else min(min_any, n_seen)
             if final_leg:
                 min_final = n_seen if min_final < 0 else min(min_final, n_seen)
-                n_img = n_seen + int(np.isin(goal.spare_id, obs.track_id).sum())
+                n_img = int(np.isin(image_ids, obs.track_id).sum())
                 min_image = n_img if min_image < 0 else min(min_image, n_img)
                 violations += int(not bool(np.all(inside)))
         if goal.key is None and goal.landmark_id.shape[0] > params.min_features:
@@ -584,8 +638,7 @@ def plan_goal(
         min_mapped=params.min_features,
     )
     info: dict[str, Any] = {"start_keyframe": start}
-    delta = fov_half_angle_rad(robot.camera, math.radians(params.fov_margin_deg))
-    lim = delta - math.radians(params.view_margin_deg)
+    lim = goal_limit_rad(robot, params)
     clearance = HybridParams().planner.clearance_m
     # every mapped landmark, for legs split into a drive and a turn (occlusion evidence)
     pool = SubGoal(
@@ -630,7 +683,13 @@ def plan_goal(
         info["route_nodes"] = [s.key for s in out]
         return out, info
     plan = gamma_plan(
-        maps, robot.camera, robot.mount, goal.world_T_goal, params.virtual, evidence=evidence
+        maps,
+        robot.camera,
+        robot.mount,
+        goal.world_T_goal,
+        params.virtual,
+        evidence=evidence,
+        limit_rad=lim,
     )
     if plan is None:
         raise ConfigError(f"no virtual image with >= 4 features for goal {goal.world_T_goal}")
@@ -746,6 +805,16 @@ def navigate_goals(
         start_true = sim.pose_xyt.copy()
         # a fresh snapshot: reached unmapped goals add keyframes
         evidence = MapEvidence(maps, p.evidence) if p.occlusion_evidence else None
+        n_usable = int(goal_image_features(maps, robot, goal, p).shape[0])
+        if n_usable < p.min_features:
+            log.warning(
+                "goal %d: its image holds %d usable mapped features (< %d): it cannot keep "
+                "%d goal features in view",
+                i,
+                n_usable,
+                p.min_features,
+                p.min_features,
+            )
         try:
             subs, info = plan_goal(
                 maps, robot, est_xyt, goal, p, start_ids=last_ids, evidence=evidence
@@ -760,6 +829,7 @@ def navigate_goals(
                     "status": "no_plan",
                     "success": False,
                     "reason": str(exc),
+                    "n_goal_image_usable": n_usable,
                 }
             )
             if on_goal is not None:
@@ -803,6 +873,7 @@ def navigate_goals(
             legs=legs,
         )
         info["n_goal_replans"] = n_replans
+        info["n_goal_image_usable"] = n_usable
         rec = goal_record(goal, res, start_true, subs, delta, info)
         if add_nodes and goal.key is None and res.status == "reached" and res.last_obs is not None:
             rec["new_node_key"] = add_goal_node(
