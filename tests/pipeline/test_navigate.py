@@ -65,6 +65,10 @@ def test_mapped_goal_reached_with_estimate_in_loop(
     assert r["final_heading_error_deg"] < head_tol
     assert r["min_goal_features_in_view"] >= 4
     assert r["fov_violations"] == 0
+    # no violation: every servoed feature stayed within Delta at the true pose, so inside
+    # the image at every step of the final leg (oracle map: mapped = true positions)
+    assert r["min_goal_features_in_fov"] == r["legs"][-1]["n_features"]
+    assert r["min_goal_image_features_in_fov"] >= r["min_goal_features_in_fov"]
     # the straight approach is FOV-feasible: the path is close to the shortest one
     assert r["path_ratio"] == pytest.approx(1.0, abs=0.1)
 

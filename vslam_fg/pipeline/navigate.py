@@ -66,6 +66,7 @@ from vslam_fg.control.visibility import Evidence, EvidenceParams, MapEvidence
 from vslam_fg.errors import ConfigError, VslamError
 from vslam_fg.estimation.base import Estimator, PixelObservations
 from vslam_fg.eval.metrics import interpolate_poses
+from vslam_fg.geometry.camera import in_view, world_to_camera
 from vslam_fg.geometry.se2 import between, wrap_angle
 from vslam_fg.io.records import Landmarks
 from vslam_fg.maps.mapset import MapSet
@@ -395,6 +396,10 @@ class DriveResult:
         min_image_features_final: the same for the goal image's features (the servoed ones
             and the image's spare ones, as the final leg began: features dropped as
             occluded still count when seen).
+        min_features_fov_final: fewest final-goal features inside the camera's field of view
+            (image bounds and depth range at the true pose and the true landmark positions,
+            occlusion and incidence ignored), over the same images (-1 if never).
+        min_image_features_fov_final: the same for the goal image's features.
         min_features_any: the same over every leg.
         fov_violations: images in which, after acquisition, a current goal feature was outside
             ``|beta| <= Delta`` as seen from the true pose (final leg).
@@ -414,11 +419,31 @@ class DriveResult:
     n_legs_done: int
     min_features_final: int
     min_image_features_final: int
+    min_features_fov_final: int
+    min_image_features_fov_final: int
     min_features_any: int
     fov_violations: int
     n_dropped: int
     last_obs: PixelObservations | None
     legs: list[dict[str, Any]] = field(default_factory=list)
+
+
+def _true_xyz(sim: SimRobot, ids: IntArray) -> FloatArray:
+    """Return the true world positions of landmarks by id, (N, 3) (NaN for unknown ids)."""
+    world = sim.scenario.world
+    order = np.argsort(world.feature_id, kind="stable")
+    sorted_ids = world.feature_id[order]
+    pos = np.clip(np.searchsorted(sorted_ids, ids), 0, max(sorted_ids.shape[0] - 1, 0))
+    out = np.full((ids.shape[0], 3), np.nan)
+    if sorted_ids.shape[0]:
+        hit = sorted_ids[pos] == ids
+        out[hit] = world.xyz_m[order[pos[hit]]]
+    return out
+
+
+def _min_count(current: int, n: int) -> int:
+    """Return the running minimum of a count that starts at -1 (never counted)."""
+    return n if current < 0 else min(current, n)
 
 
 def _feed(estimator: Estimator, sim: SimRobot, known: IntArray) -> PixelObservations | None:
@@ -480,6 +505,8 @@ def drive_route(
     status = "time_limit"
     min_final = -1
     min_image = -1
+    min_fov = -1
+    min_image_fov = -1
     min_any = -1
     violations = 0
     n_dropped = 0
@@ -493,6 +520,7 @@ def drive_route(
     leg = _open_leg(follower, sim.t_ns)
     # the goal image's features as the leg began (servoed and spare; drops do not shrink it)
     image_ids = np.union1d(follower.current.landmark_id, follower.current.spare_id)
+    image_xyz = _true_xyz(sim, image_ids)
     for _ in range(max_steps):
         est = estimator.pose()
         cmd = follower.command(est.mean_xyt, est.cov, dt_s=dt)
@@ -502,6 +530,7 @@ def drive_route(
             legs.append(_close_leg(leg, "rescued" if cmd.rescued else "reached", sim.t_ns))
             leg = _open_leg(follower, sim.t_ns)
             image_ids = np.union1d(follower.current.landmark_id, follower.current.spare_id)
+            image_xyz = _true_xyz(sim, image_ids)
         cst = follower.controller.state
         if cst.planned and cst.plan is None:
             leg["no_plan"] = True
@@ -527,7 +556,7 @@ def drive_route(
         final_leg = follower.index == len(follower.subgoals) - 1
         feats = goal.features_goal_xy()
         n_obs = int(np.isin(goal.landmark_id, obs.track_id).sum())
-        leg["min_seen"] = n_obs if leg["min_seen"] < 0 else min(leg["min_seen"], n_obs)
+        leg["min_seen"] = _min_count(leg["min_seen"], n_obs)
         if leg["seen_at_start"] < 0:
             leg["seen_at_start"] = n_obs
         beta, _ = feature_bearings(between(goal.world_T_goal, sim.pose_xyt), feats, forward)
@@ -536,11 +565,14 @@ def drive_route(
             acquired = follower.index
         if acquired == follower.index:
             n_seen = int(np.isin(goal.landmark_id, obs.track_id).sum())
-            min_any = n_seen if min_any < 0 else min(min_any, n_seen)
+            min_any = _min_count(min_any, n_seen)
             if final_leg:
-                min_final = n_seen if min_final < 0 else min(min_final, n_seen)
-                n_img = int(np.isin(image_ids, obs.track_id).sum())
-                min_image = n_img if min_image < 0 else min(min_image, n_img)
+                min_final = _min_count(min_final, n_seen)
+                min_image = _min_count(min_image, int(np.isin(image_ids, obs.track_id).sum()))
+                fov = in_view(cam, world_to_camera(sim.pose_xyt, sim.robot.mount, image_xyz))
+                min_image_fov = _min_count(min_image_fov, int(fov.sum()))
+                servoed = np.isin(image_ids, goal.landmark_id)
+                min_fov = _min_count(min_fov, int(fov[servoed].sum()))
                 violations += int(not bool(np.all(inside)))
         if goal.key is None and goal.landmark_id.shape[0] > params.min_features:
             # virtual goal: features predicted well inside the view but not seen are occluded
@@ -570,6 +602,8 @@ def drive_route(
         n_legs_done=follower.index + int(status == "reached"),
         min_features_final=min_final,
         min_image_features_final=min_image,
+        min_features_fov_final=min_fov,
+        min_image_features_fov_final=min_image_fov,
         min_features_any=min_any,
         fov_violations=violations,
         n_dropped=n_dropped,
@@ -740,6 +774,8 @@ def goal_record(
         "time_s": res.duration_s,
         "min_goal_features_in_view": res.min_features_final,
         "min_goal_image_features_in_view": res.min_image_features_final,
+        "min_goal_features_in_fov": res.min_features_fov_final,
+        "min_goal_image_features_in_fov": res.min_image_features_fov_final,
         "min_features_in_view_any_leg": res.min_features_any,
         "fov_violations": res.fov_violations,
         "n_switches": res.n_switches,
@@ -1149,16 +1185,14 @@ def summarise(records: list[dict[str, Any]]) -> dict[str, Any]:
     ok = [r for r in records if r.get("success")]
     pos = np.array([r["final_error_m"] for r in records if "final_error_m" in r])
     head = np.array([r["final_heading_error_deg"] for r in records if "final_error_m" in r])
-    feats = [
-        r["min_goal_features_in_view"]
-        for r in records
-        if r.get("min_goal_features_in_view", -1) >= 0
-    ]
-    image_feats = [
-        r["min_goal_image_features_in_view"]
-        for r in records
-        if r.get("min_goal_image_features_in_view", -1) >= 0
-    ]
+
+    def counts(name: str) -> list[int]:
+        return [int(r[name]) for r in records if r.get(name, -1) >= 0]
+
+    feats = counts("min_goal_features_in_view")
+    image_feats = counts("min_goal_image_features_in_view")
+    fov_feats = counts("min_goal_features_in_fov")
+    fov_image_feats = counts("min_goal_image_features_in_fov")
     ratios = [
         r["path_ratio"]
         for r in records
@@ -1180,6 +1214,10 @@ def summarise(records: list[dict[str, Any]]) -> dict[str, Any]:
         "n_goals_below_4_goal_features": sum(1 for f in feats if f < 4),
         "min_goal_image_features_in_view": min(image_feats) if image_feats else None,
         "n_goals_below_4_goal_image_features": sum(1 for f in image_feats if f < 4),
+        "min_goal_features_in_fov": min(fov_feats) if fov_feats else None,
+        "n_goals_below_4_goal_features_in_fov": sum(1 for f in fov_feats if f < 4),
+        "min_goal_image_features_in_fov": min(fov_image_feats) if fov_image_feats else None,
+        "n_goals_below_4_goal_image_features_in_fov": sum(1 for f in fov_image_feats if f < 4),
         "fov_violations": int(sum(r.get("fov_violations", 0) for r in records)),
         "path_ratio_median_single_leg": float(np.median(ratios)) if ratios else None,
         "n_single_leg_reached": len(ratios),
