@@ -138,6 +138,34 @@ def test_leg_features_keeps_features_in_view_at_both_ends() -> None:
     np.testing.assert_array_equal(acq.landmark_id, np.arange(6))
 
 
+def test_leg_features_drops_features_beyond_the_depth_limit_at_either_end() -> None:
+    # a wall 6 m ahead of the goal (camera depth 5.9 m there), the anchor 1.5 m behind it
+    goal = _goal(np.array([1.0, 2.0, 0.5]), _wall_feats(), True)
+    behind = compose(goal.world_T_goal, np.array([-1.5, 0.1, 0.0]))
+    depth_goal = 6.0 - FWD_M
+
+    def kept(anchor: np.ndarray, max_depth_m: float) -> np.ndarray:
+        leg = leg_features(
+            goal,
+            anchor,
+            None,
+            limit_rad=LIMIT_RAD,
+            forward_m=FWD_M,
+            clearance_m=CLEAR_M,
+            max_features=12,
+            max_depth_m=max_depth_m,
+        )
+        return leg.landmark_id
+
+    # the far end of the leg is the anchor (about 1.5 m deeper): a limit between the two
+    # depths keeps none, one beyond the anchor's depth keeps all
+    assert kept(behind, depth_goal + 0.75).shape[0] == 0
+    np.testing.assert_array_equal(kept(behind, depth_goal + 1.6), np.arange(6))
+    # at the goal itself (rotation only): a limit just short of the wall keeps none
+    assert kept(goal.world_T_goal.copy(), depth_goal - 0.1).shape[0] == 0
+    np.testing.assert_array_equal(kept(goal.world_T_goal.copy(), depth_goal + 0.1), np.arange(6))
+
+
 def test_select_legs_takes_farthest_feasible_node_within_max_leg() -> None:
     feats_world = _wall_feats(8, 8.0)
     cands = []

@@ -202,6 +202,7 @@ def choose_alpha(
     *,
     evidence: Evidence | None = None,
     limit_rad: float | None = None,
+    max_depth_m: float | None = None,
 ) -> AlphaChoice | None:
     """Choose alpha (>= ``min_features`` virtually visible features) and the keyframe D.
 
@@ -213,10 +214,12 @@ def choose_alpha(
     none does, the rule without ``evidence`` decides. With ``limit_rad`` (the controller's
     usable half FOV), only features within that bearing at the goal can be in alpha: one
     nearer the image border is in the virtual image but no path holds it in view to the end
-    (it stays a spare). None when no keyframe qualifies.
+    (it stays a spare); likewise one deeper than ``max_depth_m`` (near the camera's range
+    limit, it leaves the view as soon as the robot backs off). None when no keyframe
+    qualifies.
     """
     view = virtual_view(maps, camera, mount, world_T_goal, params)
-    usable = usable_mask(view, mount, limit_rad)
+    usable = usable_mask(view, mount, limit_rad, max_depth_m)
     if int(usable.sum()) < params.min_features:
         return None
     goal = view.world_T_goal
@@ -259,23 +262,34 @@ def choose_alpha(
     return AlphaChoice(keyframe=key, view=part(shared), others=part(~shared))
 
 
-def usable_mask(view: VirtualView, mount: CameraMount, limit_rad: float | None) -> BoolArray:
+def usable_mask(
+    view: VirtualView,
+    mount: CameraMount,
+    limit_rad: float | None,
+    max_depth_m: float | None = None,
+) -> BoolArray:
     """Tell which features of a virtual view lie within ``limit_rad`` of the camera axis.
 
     Args:
         view: the virtual view (its goal pose and landmark positions).
         mount: camera mount (the bearing is taken from the camera centre, ``forward_m``
             ahead of the axle).
-        limit_rad: bearing limit, radians; None: every feature of the view.
+        limit_rad: bearing limit, radians; None: no limit.
+        max_depth_m: farthest camera depth (along the optical axis), metres; None: no limit.
 
     Returns:
         (N,) booleans.
     """
-    if limit_rad is None:
-        return np.ones(view.landmark_id.shape[0], dtype=np.bool_)
+    ok = np.ones(view.landmark_id.shape[0], dtype=np.bool_)
+    if limit_rad is None and max_depth_m is None:
+        return ok
     rel = transform_points(inverse(view.world_T_goal), view.xyz_m[:, :2])
-    beta, _ = feature_bearings(np.zeros(3), rel, mount.forward_m)
-    return np.asarray(np.abs(beta) <= limit_rad, dtype=np.bool_)
+    beta, rho = feature_bearings(np.zeros(3), rel, mount.forward_m)
+    if limit_rad is not None:
+        ok &= np.abs(beta) <= limit_rad
+    if max_depth_m is not None:
+        ok &= rho * np.cos(beta) <= max_depth_m
+    return ok
 
 
 def view_subgoal(view: VirtualView, *, final: bool, spare: VirtualView | None = None) -> SubGoal:
@@ -315,10 +329,11 @@ def gamma_plan(
     *,
     evidence: Evidence | None = None,
     limit_rad: float | None = None,
+    max_depth_m: float | None = None,
 ) -> VirtualPlan | None:
     """Plan the servoing to an unmapped goal: alpha directly, else via Gamma intermediates.
 
-    ``evidence`` and ``limit_rad`` are passed to :func:`choose_alpha`.
+    ``evidence``, ``limit_rad`` and ``max_depth_m`` are passed to :func:`choose_alpha`.
 
     The Gamma planner steps from the goal towards the nearest keyframe, then (when that
     line gives no alpha) towards the next nearest, up to ``gamma_lines`` keyframes.
@@ -327,7 +342,16 @@ def gamma_plan(
         The plan, or None when none of those lines gives an alpha.
     """
     goal = np.asarray(world_T_goal, np.float64).reshape(3)
-    direct = choose_alpha(maps, camera, mount, goal, params, evidence=evidence, limit_rad=limit_rad)
+    direct = choose_alpha(
+        maps,
+        camera,
+        mount,
+        goal,
+        params,
+        evidence=evidence,
+        limit_rad=limit_rad,
+        max_depth_m=max_depth_m,
+    )
     if direct is not None:
         return VirtualPlan(
             keyframe=direct.keyframe,
@@ -349,7 +373,14 @@ def gamma_plan(
                 [*(goal[:2] + s * (near[:2] - goal[:2])), float(wrap_angle(goal[2] + s * dth))]
             )
             alpha = choose_alpha(
-                maps, camera, mount, p, params, evidence=evidence, limit_rad=limit_rad
+                maps,
+                camera,
+                mount,
+                p,
+                params,
+                evidence=evidence,
+                limit_rad=limit_rad,
+                max_depth_m=max_depth_m,
             )
             if alpha is None:
                 continue

@@ -58,6 +58,7 @@ from vslam_fg.pipeline.navigate import (
     NavParams,
     SimRobot,
     goal_limit_rad,
+    goal_max_depth_m,
     navigate_goals,
     plan_goal,
 )
@@ -396,6 +397,7 @@ def drive_goals_recorded(
                 p.virtual,
                 evidence=evidence,
                 limit_rad=goal_limit_rad(robot, p),
+                max_depth_m=goal_max_depth_m(robot, p),
             )
             if plan is not None:
                 alpha_id = plan.subgoals[0].landmark_id.copy()

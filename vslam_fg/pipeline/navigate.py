@@ -117,6 +117,9 @@ class NavParams:
         max_goal_features: most goal features given to the controller (the most central).
         view_margin_deg: goal features must lie this far inside the controller's ``Delta``
             at the goal, degrees.
+        depth_margin_m: goal features must lie at least this much nearer than the camera's
+            ``max_depth_m`` (along the optical axis) at the goal and at both ends of a
+            straight leg, metres.
         rescue: when a sub-goal has no FOV-feasible plan, replace it by a feature subset or
             a step-back pose from which a plan exists
             (:func:`vslam_fg.control.route.rescue_subgoals`) before the nominal fallback.
@@ -147,6 +150,7 @@ class NavParams:
     pixel_std_px: float | None = None
     max_goal_features: int = 12
     view_margin_deg: float = 1.5
+    depth_margin_m: float = 1.0
     rescue: bool = True
     occlusion_evidence: bool = True
     evidence: EvidenceParams = field(default_factory=EvidenceParams)
@@ -174,6 +178,8 @@ class NavParams:
                 raise ConfigError(f"{name} must be positive, got {val}")
         if self.min_features < 1:
             raise ConfigError(f"min_features must be >= 1, got {self.min_features}")
+        if not (math.isfinite(self.depth_margin_m) and self.depth_margin_m >= 0):
+            raise ConfigError(f"depth_margin_m must be >= 0, got {self.depth_margin_m}")
 
 
 def route_params(robot: RobotConfig, params: NavParams) -> RouteParams:
@@ -207,6 +213,21 @@ def goal_limit_rad(robot: RobotConfig, params: NavParams) -> float:
     return delta - math.radians(params.view_margin_deg)
 
 
+def goal_max_depth_m(robot: RobotConfig, params: NavParams) -> float:
+    """Return the farthest camera depth of a goal feature: the camera's less the margin, m.
+
+    Raises:
+        ConfigError: when the margin leaves no depth range.
+    """
+    far = robot.camera.max_depth_m - params.depth_margin_m
+    if not far > robot.camera.min_depth_m:
+        raise ConfigError(
+            f"depth_margin_m ({params.depth_margin_m}) leaves no depth range for a camera "
+            f"seeing {robot.camera.min_depth_m}-{robot.camera.max_depth_m} m"
+        )
+    return far
+
+
 def goal_image_features(
     maps: MapSet,
     robot: RobotConfig,
@@ -217,7 +238,8 @@ def goal_image_features(
 
     A mapped goal: the mapped landmarks of its keyframe; an unmapped goal: its virtual image
     (:func:`vslam_fg.control.virtual.virtual_view`, the map's occlusion evidence at the goal);
-    both restricted to features within :func:`goal_limit_rad` at the goal. With fewer than
+    both restricted to features within :func:`goal_limit_rad` and :func:`goal_max_depth_m`
+    at the goal. With fewer than
     ``min_features`` of them the goal is not servoable with that many features in view
     (eq. 2-3 needs 4): navigation still tries, and says so.
 
@@ -231,13 +253,14 @@ def goal_image_features(
         (K,) landmark ids.
     """
     lim = goal_limit_rad(robot, params)
+    far = goal_max_depth_m(robot, params)
     if goal.key is not None:
         sub = keyframe_subgoal(maps, goal.key, final=True)
         ids, xy = sub.landmark_id, sub.features_goal_xy()
-        beta, _ = feature_bearings(np.zeros(3), xy, robot.mount.forward_m)
-        return ids[np.abs(beta) <= lim]
+        beta, rho = feature_bearings(np.zeros(3), xy, robot.mount.forward_m)
+        return ids[(np.abs(beta) <= lim) & (rho * np.cos(beta) <= far)]
     view = virtual_view(maps, robot.camera, robot.mount, goal.world_T_goal, params.virtual)
-    return view.landmark_id[usable_mask(view, robot.mount, lim)]
+    return view.landmark_id[usable_mask(view, robot.mount, lim, far)]
 
 
 # --------------------------------------------------------------------------- true robot
@@ -673,6 +696,7 @@ def plan_goal(
     )
     info: dict[str, Any] = {"start_keyframe": start}
     lim = goal_limit_rad(robot, params)
+    far = goal_max_depth_m(robot, params)
     clearance = HybridParams().planner.clearance_m
     # every mapped landmark, for legs split into a drive and a turn (occlusion evidence)
     pool = SubGoal(
@@ -694,6 +718,7 @@ def plan_goal(
             max_leg_m=params.max_leg_m,
             evidence=evidence,
             pool=pool,
+            max_depth_m=far,
         )
 
     def route(target: int) -> list[SubGoal]:
@@ -724,6 +749,7 @@ def plan_goal(
         params.virtual,
         evidence=evidence,
         limit_rad=lim,
+        max_depth_m=far,
     )
     if plan is None:
         raise ConfigError(f"no virtual image with >= 4 features for goal {goal.world_T_goal}")
