@@ -57,6 +57,7 @@ from vslam_fg.pipeline.navigate import (
     GoalSpec,
     NavParams,
     SimRobot,
+    goal_image_features,
     goal_limit_rad,
     goal_max_depth_m,
     navigate_goals,
@@ -237,7 +238,9 @@ def choose_demo_goals(
     the keyframes ``unmapped_min/max_separation_m`` from the mapped goal are tried, most
     landmarks first; the goal is ``compose(keyframe pose, unmapped_offset_xyt)`` and is kept
     when it is ``wall_clearance_m`` from every wall and box, the straight line from the
-    keyframe to it crosses no wall, it is at least 1 cm / 1 deg from every keyframe, and
+    keyframe to it crosses no wall, it is at least 1 cm / 1 deg from every keyframe, its
+    virtual image holds ``min_features`` usable features
+    (:func:`vslam_fg.pipeline.navigate.goal_image_features`), and
     :func:`vslam_fg.pipeline.navigate.plan_goal` finds a plan to it from the mapped goal
     (an alpha set, and a route to its keyframe D). Only keyframes the topological map routes
     to from the start's nearest keyframe are considered.
@@ -290,6 +293,8 @@ def choose_demo_goals(
         if bool(np.any((np.hypot(rel[:, 0], rel[:, 1]) < 0.01) & (np.abs(rel[:, 2]) < 0.0175))):
             continue
         spec = GoalSpec(world_T_goal=goal, key=None, true_xyt=goal.copy())
+        if goal_image_features(maps, robot, spec, params.nav).shape[0] < params.nav.min_features:
+            continue  # its virtual image holds too few usable features (the study's test)
         try:  # alpha and D exist, and D can be reached from the mapped goal
             plan_goal(maps, robot, kf_m.pose_xyt, spec, params.nav)
         except (NoRouteError, ConfigError):
