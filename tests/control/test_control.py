@@ -194,7 +194,7 @@ def test_hybrid_random_feasible_starts(x: float, y: float, heading: float) -> No
 def test_executed_over_shortest_path_single_feature() -> None:
     params = HybridParams()
     feat = np.array([[3.0, 0.0]])
-    ratios = []
+    ratios, segments = [], []
     for x, y in [(-2.0, 0.0), (-2.0, -1.5), (-1.0, 0.75), (0.0, -0.75), (1.0, 1.5), (1.0, -0.75)]:
         start = (x, y, math.atan2(-y, 3.0 - x))
         p, out, max_beta, _, executed = _run(start, feat, params)
@@ -203,8 +203,10 @@ def test_executed_over_shortest_path_single_feature() -> None:
         assert math.hypot(x - p[0], y - p[1]) <= best + 1e-9
         assert best <= executed * (1 + 1e-6)
         ratios.append(executed / best)
-    assert max(ratios) > 1.1  # the grid includes non-straight cases
-    assert float(np.median(ratios)) <= 1.3
+        segments.append(out.plan_segments[0])
+    assert max(segments) > 1  # the grid includes non-straight cases
+    # the polished plan (at Delta - 1 deg) is within 8 % of the one-feature optimum here
+    assert float(np.median(ratios)) <= 1.1 and max(ratios) <= 1.15
 
 
 def test_shortest_known_answers() -> None:

@@ -21,17 +21,31 @@ each vertex to shorten the path while keeping it feasible. The result approximat
 shortest FOV-feasible path of Bhattacharya, Murrieri and Bicchi (T-RO 2007) and Salaris et
 al. (T-RO 2010), whose optimal words are made of straight lines and logarithmic spirals; a
 polyline replaces each spiral arc by chords, so its length is an upper bound on the optimum.
+
+The descent moves one vertex at a time and stalls where the path follows the FOV boundary
+(moving a vertex turns both adjacent segments, whose far ends are at the bearing limit too).
+:func:`polish_fov_path` (on with ``PlannerParams.polish_piece_m > 0``) therefore splits the
+polyline into pieces of at most ``piece_m`` and moves all vertices jointly (SLSQP, the bearing
+and clearance conditions above as piecewise smooth inequality constraints), which lets the chords
+approach the spiral arcs. Each level is a feasible polyline (checked exactly, not only to the
+solver's tolerance), so its length stays an upper bound on the optimum; its excess over the
+optimum of the class shrinks about linearly with the piece length (a chord of a spiral at the
+limit must start ``~ its turn angle`` inside it). :func:`reference_fov_path_length` repeats
+the polish at halved piece lengths until the length changes by less than a tolerance: the
+benchmark's tight reference for the multi-feature optimum.
 """
 
 from __future__ import annotations
 
 import heapq
+import itertools
 import logging
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
+from scipy.optimize import minimize
 
 from vslam_fg.errors import ConfigError
 from vslam_fg.geometry.se2 import wrap_angle
@@ -58,6 +72,14 @@ class PlannerParams:
         endpoint_rays: add graph nodes along the feasible directions of motion from the
             start and the goal (finds plans where the features nearly fill the FOV and the
             feasible cone is narrower than the grid's angular resolution).
+        polish_piece_m: when positive, shorten the found polyline with
+            :func:`polish_fov_path` at this piece length, metres (0: off, the planner
+            before the polish). It never changes whether a plan is found, only its shape
+            and length.
+        polish_iters: iteration limit of that polish (SLSQP iterations).
+        polish_max_pieces: the polish splits the path into at most this many pieces (or
+            one more than its segments; the piece length grows on long paths): every vertex
+            costs the controller a stop and a rotation, several seconds.
     """
 
     spacing_m: float = 0.2
@@ -68,8 +90,18 @@ class PlannerParams:
     refine_iters: int = 16
     fallback_levels: int = 0
     endpoint_rays: bool = False
+    polish_piece_m: float = 0.4
+    polish_iters: int = 60
+    polish_max_pieces: int = 24
 
     def __post_init__(self) -> None:
+        if not (math.isfinite(self.polish_piece_m) and self.polish_piece_m >= 0):
+            raise ConfigError(f"polish_piece_m must be >= 0, got {self.polish_piece_m}")
+        if self.polish_iters < 1 or self.polish_max_pieces < 1:
+            raise ConfigError(
+                f"polish_iters ({self.polish_iters}) and polish_max_pieces "
+                f"({self.polish_max_pieces}) must be >= 1"
+            )
         for name in ("spacing_m", "radius_m", "region_margin_m", "clearance_m"):
             val = getattr(self, name)
             if not (math.isfinite(val) and val > 0):
@@ -109,7 +141,12 @@ class FovPlan:
 
 
 def _bearings_ok(
-    p_xy: FloatArray, heading_rad: FloatArray, feats: FloatArray, limit_rad: float, d: float
+    p_xy: FloatArray,
+    heading_rad: FloatArray,
+    feats: FloatArray,
+    limit_rad: float,
+    d: float,
+    max_range_m: float | None = None,
 ) -> NDArray[np.bool_]:
     """Tell, per row, whether every feature is within ``limit`` of the camera axis.
 
@@ -119,13 +156,18 @@ def _bearings_ok(
         feats: (N, 2) features.
         limit_rad: bearing limit.
         d: camera offset ahead of the axle, metres.
+        max_range_m: farthest distance of a feature from the camera, metres (None: any).
     """
     c, s = np.cos(heading_rad), np.sin(heading_rad)
     cx = p_xy[:, 0] + d * c
     cy = p_xy[:, 1] + d * s
-    ang = np.arctan2(feats[None, :, 1] - cy[:, None], feats[None, :, 0] - cx[:, None])
-    beta = wrap_angle(ang - heading_rad[:, None])
-    out: NDArray[np.bool_] = np.all(np.abs(beta) <= limit_rad, axis=1)
+    dx = feats[None, :, 0] - cx[:, None]
+    dy = feats[None, :, 1] - cy[:, None]
+    beta = wrap_angle(np.arctan2(dy, dx) - heading_rad[:, None])
+    ok = np.abs(beta) <= limit_rad
+    if max_range_m is not None:
+        ok &= np.hypot(dx, dy) <= max_range_m
+    out: NDArray[np.bool_] = np.all(ok, axis=1)
     return out
 
 
@@ -136,6 +178,7 @@ def segment_directions(
     limit_rad: float,
     forward_m: float,
     clearance_m: float,
+    max_range_m: float | None = None,
 ) -> IntArray:
     """Return, per segment, +1 if it can be driven forwards, -1 backwards, 0 if infeasible.
 
@@ -150,6 +193,10 @@ def segment_directions(
         limit_rad: bearing limit ``L``, radians.
         forward_m: camera offset ``d``, metres.
         clearance_m: minimum distance from the axle segment to every feature, metres.
+        max_range_m: farthest distance of a feature from the camera at both ends, metres
+            (None: any). The camera moves on a straight line along the segment, so the
+            distance to a point is convex along it and the ends suffice; the camera's depth
+            limit is implied (depth <= range).
 
     Returns:
         (E,) int64 in {-1, 0, 1}.
@@ -171,8 +218,8 @@ def segment_directions(
     clear = np.all(np.hypot(qx, qy) >= clearance_m, axis=1) & (length > 0)
     out = np.zeros(a.shape[0], dtype=np.int64)
     for sign, hh in ((1, h), (-1, h + math.pi)):
-        ok = clear & _bearings_ok(a, hh, f, limit_rad, forward_m)
-        ok &= _bearings_ok(b, hh, f, limit_rad, forward_m)
+        ok = clear & _bearings_ok(a, hh, f, limit_rad, forward_m, max_range_m)
+        ok &= _bearings_ok(b, hh, f, limit_rad, forward_m, max_range_m)
         out = np.where(ok & (out == 0), sign, out)
     return out
 
@@ -223,11 +270,21 @@ def _feasible_chain(pts: FloatArray, check: _Checker) -> bool:
 class _Checker:
     """Segment check bound to the features and limits (a plain callable)."""
 
-    def __init__(self, feats: FloatArray, limit: float, d: float, clearance: float) -> None:
+    def __init__(
+        self,
+        feats: FloatArray,
+        limit: float,
+        d: float,
+        clearance: float,
+        max_range_m: float | None = None,
+    ) -> None:
         self.feats, self.limit, self.d, self.clearance = feats, limit, d, clearance
+        self.max_range_m = max_range_m
 
     def __call__(self, a: FloatArray, b: FloatArray) -> IntArray:
-        return segment_directions(a, b, self.feats, self.limit, self.d, self.clearance)
+        return segment_directions(
+            a, b, self.feats, self.limit, self.d, self.clearance, self.max_range_m
+        )
 
 
 def _string_pull(pts: FloatArray, check: _Checker) -> FloatArray:
@@ -271,6 +328,212 @@ def _refine(pts: FloatArray, check: _Checker, step_m: float, iters: int) -> Floa
         p = p[keep]
         step *= 0.6
     return p
+
+
+def _drop_redundant(p: FloatArray, check: _Checker) -> FloatArray:
+    """Drop each vertex whose neighbours (the last kept one and the next) join feasibly."""
+    keep = [0]
+    for k in range(1, p.shape[0] - 1):
+        if int(check(p[keep[-1] : keep[-1] + 1], p[k + 1 : k + 2])[0]) == 0:
+            keep.append(k)
+    keep.append(p.shape[0] - 1)
+    return p[keep]
+
+
+def _subdivide(p: FloatArray, piece_m: float) -> FloatArray:
+    """Split every segment into equal pieces of at most ``piece_m`` (same headings)."""
+    out = [p[:1]]
+    for a, b in itertools.pairwise(p):
+        k = max(1, math.ceil(float(np.hypot(*(b - a))) / piece_m))
+        t = np.arange(1, k + 1, dtype=np.float64)[:, None] / k
+        out.append(a + t * (b - a))
+    return np.vstack(out)
+
+
+def _polyline_length(p: FloatArray) -> float:
+    return float(np.sum(np.hypot(*np.diff(p, axis=0).T)))
+
+
+def _cone_constraints(
+    a: FloatArray,
+    b: FloatArray,
+    sign: FloatArray,
+    feats: FloatArray,
+    limit: float,
+    d: float,
+    clearance: float,
+) -> FloatArray:
+    """Return the feasibility margins of segments ``a -> b``, (E, 6), all >= 0 if feasible.
+
+    Columns: at ``a`` then at ``b``, ``min_i sin(L - beta_i)`` and ``min_i sin(L + beta_i)``
+    (both >= 0 iff every ``|beta_i| <= L``, for wrapped bearings); the squared distance of the
+    axle segment to the nearest feature minus ``clearance^2``, m^2; the squared segment length,
+    m^2. ``sign`` is +1 (forwards) or -1 (backwards) per segment; the heading is the direction
+    of ``sign (b - a)`` and the camera sits ``d`` ahead of the axle along it. Smooth in the
+    vertices except where the minimising feature changes.
+    """
+    v = (b - a) * sign[:, None]
+    n2 = v[:, 0] ** 2 + v[:, 1] ** 2
+    n = np.sqrt(n2)
+    e = v / np.maximum(n, 1e-12)[:, None]
+    sl, cl = math.sin(limit), math.cos(limit)
+    cols = []
+    for p in (a, b):
+        c = p + d * e
+        w = feats[None, :, :] - c[:, None, :]
+        wn = np.maximum(np.hypot(w[..., 0], w[..., 1]), 1e-12)
+        cos_b = (e[:, None, 0] * w[..., 0] + e[:, None, 1] * w[..., 1]) / wn
+        sin_b = (e[:, None, 0] * w[..., 1] - e[:, None, 1] * w[..., 0]) / wn
+        cols += [np.min(sl * cos_b - cl * sin_b, axis=1), np.min(sl * cos_b + cl * sin_b, axis=1)]
+    ab = b - a
+    t = (feats[None, :, 0] - a[:, None, 0]) * ab[:, None, 0] + (
+        feats[None, :, 1] - a[:, None, 1]
+    ) * ab[:, None, 1]
+    t = np.clip(t / np.maximum(n2, 1e-18)[:, None], 0.0, 1.0)
+    qx = a[:, None, 0] + t * ab[:, None, 0] - feats[None, :, 0]
+    qy = a[:, None, 1] + t * ab[:, None, 1] - feats[None, :, 1]
+    cols.append(np.min(qx**2 + qy**2, axis=1) - clearance**2)
+    cols.append(n2)
+    return np.stack(cols, axis=1)
+
+
+def polish_fov_path(
+    waypoints_xy: ArrayLike,
+    features_xy: ArrayLike,
+    *,
+    limit_rad: float,
+    forward_m: float,
+    clearance_m: float,
+    piece_m: float,
+    max_iter: int,
+    max_pieces: int | None = None,
+    tighten_rad: float = 1e-4,
+    min_segment_m: float = 1e-3,
+    max_range_m: float | None = None,
+) -> FloatArray:
+    """Shorten a FOV-feasible polyline by moving all its vertices jointly; keep it feasible.
+
+    Every segment is split into equal pieces of at most ``piece_m`` (pieces of a feasible
+    segment are feasible: same heading, bearings monotone along it), then SLSQP minimises the
+    total length over the interior vertices (the ends stay fixed) subject to, per piece and
+    with its driving direction kept, every bearing within ``limit - tighten`` at both ends,
+    ``clearance`` from every feature, and a length of at least ``min_segment_m``
+    (:func:`_cone_constraints`; the constraint Jacobian by forward differences, 4 batched
+    evaluations thanks to its banded structure). The best iterate that passes the exact
+    check (:func:`segment_directions` with ``limit_rad`` and ``clearance_m``) is kept, then
+    every vertex whose neighbours join feasibly is dropped. The result is never longer than
+    the input, and it is the input when nothing feasible and shorter was found.
+
+    Args:
+        waypoints_xy: (M+1, 2) feasible polyline (start first, goal last), metres.
+        features_xy: (N, 2) features, metres.
+        limit_rad: bearing limit ``L``, radians.
+        forward_m: camera offset ``d``, metres.
+        clearance_m: minimum distance of the axle path from every feature, metres.
+        piece_m: longest piece after the split, metres.
+        max_iter: SLSQP iteration limit.
+        max_pieces: when given, the piece length grows to ``length / (max_pieces - M)`` if
+            that is longer, so that there are at most ``max(max_pieces, M + 1)`` pieces.
+        tighten_rad: the solver works with ``L - tighten_rad`` so that its iterates pass
+            the exact check, radians.
+        min_segment_m: shortest piece allowed during the solve, metres.
+        max_range_m: farthest feature distance from the camera at every vertex, metres
+            (None: any); enforced by the exact check only (an iterate beyond it is
+            rejected, not steered).
+
+    Returns:
+        (M'+1, 2) feasible polyline with the same ends, no longer than the input.
+
+    Raises:
+        ConfigError: if ``piece_m`` is not positive.
+    """
+    if not (math.isfinite(piece_m) and piece_m > 0):
+        raise ConfigError(f"piece_m must be positive, got {piece_m}")
+    pts = np.asarray(waypoints_xy, dtype=np.float64).reshape(-1, 2)
+    f = np.asarray(features_xy, dtype=np.float64).reshape(-1, 2)
+    check = _Checker(f, limit_rad, forward_m, clearance_m, max_range_m)
+    if max_pieces is not None:
+        spare = max(max_pieces - (pts.shape[0] - 1), 1)
+        piece_m = max(piece_m, _polyline_length(pts) / spare)
+    sub = _subdivide(pts, piece_m)
+    if sub.shape[0] <= 2:
+        return pts
+    sign = check(sub[:-1], sub[1:]).astype(np.float64)
+    if bool(np.any(sign == 0)):
+        logger.debug("polish: the input polyline is not feasible; left as is")
+        return pts
+    s, g = sub[0], sub[-1]
+    n_e, n_v = sub.shape[0] - 1, sub.shape[0] - 2
+    lim = limit_rad - tighten_rad
+    clear = clearance_m * (1.0 + 1e-6) + 1e-9
+    lower = np.array([0.0, 0.0, 0.0, 0.0, 0.0, min_segment_m**2])
+
+    def unpack(x: FloatArray) -> FloatArray:
+        return np.vstack([s, x.reshape(-1, 2), g])
+
+    def cons_of(p: FloatArray) -> FloatArray:
+        return _cone_constraints(p[:-1], p[1:], sign, f, lim, forward_m, clear)
+
+    def objective(x: FloatArray) -> tuple[float, FloatArray]:
+        dv = np.diff(unpack(x), axis=0)
+        n = np.hypot(dv[:, 0], dv[:, 1])
+        u = dv / np.maximum(n, 1e-12)[:, None]
+        return float(np.sum(n)), (u[:-1] - u[1:]).ravel()
+
+    def cons(x: FloatArray) -> FloatArray:
+        out: FloatArray = (cons_of(unpack(x)) - lower).ravel()
+        return out
+
+    def cons_jac(x: FloatArray) -> FloatArray:
+        p = unpack(x)
+        a0, b0 = p[:-1], p[1:]
+        base = cons_of(p)
+        k_c = base.shape[1]
+        jac = np.zeros((n_e, k_c, n_v, 2))
+        seg = np.arange(n_e)
+        h = 1e-7
+        for end in (0, 1):
+            vtx = seg + end - 1  # interior-vertex index of this end of each segment
+            inner = (vtx >= 0) & (vtx < n_v)
+            for ax in (0, 1):
+                a, b = a0.copy(), b0.copy()
+                (a if end == 0 else b)[:, ax] += h
+                dc = (_cone_constraints(a, b, sign, f, lim, forward_m, clear) - base) / h
+                jac[seg[inner], :, vtx[inner], ax] = dc[inner]
+        return jac.reshape(n_e * k_c, n_v * 2)
+
+    best_pts: list[FloatArray] = [sub]
+    best_len = [_polyline_length(sub)]
+
+    def keep_best(x: FloatArray) -> None:
+        p = unpack(x)
+        if not bool(np.all(np.isfinite(p))):
+            return
+        length = _polyline_length(p)
+        if length < best_len[0] and _feasible_chain(p, check):
+            best_pts[0], best_len[0] = p, length
+
+    res = minimize(
+        objective,
+        sub[1:-1].ravel(),
+        jac=True,
+        method="SLSQP",
+        constraints=[{"type": "ineq", "fun": cons, "jac": cons_jac}],
+        options={"maxiter": max_iter, "ftol": 1e-9},
+        callback=keep_best,
+    )
+    keep_best(np.asarray(res.x, dtype=np.float64))
+    out = _drop_redundant(best_pts[0], check)
+    if not _feasible_chain(out, check) or _polyline_length(out) > _polyline_length(pts):
+        return pts
+    logger.debug(
+        "polish: %.3f m -> %.3f m (%d SLSQP iterations, %s)",
+        _polyline_length(pts),
+        _polyline_length(out),
+        res.nit,
+        res.message,
+    )
+    return out
 
 
 def _ray_nodes(
@@ -362,11 +625,14 @@ def plan_fov_path(
     delta_rad: float,
     forward_m: float,
     params: PlannerParams,
+    max_range_m: float | None = None,
 ) -> FovPlan | None:
     """Plan a short FOV-feasible polyline from ``start_xy`` to the goal position.
 
     The goal heading must be feasible at the goal (the features are in view in the goal
-    image); the rotation from the last segment's heading to it is then feasible too.
+    image); the rotation from the last segment's heading to it is then feasible too. With
+    ``params.polish_piece_m > 0`` the grid search's polyline is then shortened by
+    :func:`polish_fov_path` (same constraints, so the plan stays feasible).
 
     Args:
         start_xy: (2,) start axle position in the goal frame, metres.
@@ -375,6 +641,12 @@ def plan_fov_path(
         delta_rad: usable half FOV ``Delta``, radians.
         forward_m: camera offset ``d``, metres.
         params: planner parameters.
+        max_range_m: farthest distance of a feature from the camera anywhere on the path,
+            metres (None: any): checked at both ends of every segment, which suffices on
+            the segment and during the rotations at its ends (the distance grows with the
+            angle between the optical axis and the feature, monotone in the heading). When
+            the start or the goal is already farther (axle distance plus ``forward_m``),
+            that distance is the limit: the path may not go farther than its ends.
 
     Returns:
         The plan, or None if the search found no feasible path (then the start or the goal is
@@ -387,7 +659,10 @@ def plan_fov_path(
     limit = delta_rad - params.plan_margin_rad
     if not limit > 0:
         raise ConfigError(f"plan margin {params.plan_margin_rad} leaves no FOV of {delta_rad}")
-    check = _Checker(f, limit, forward_m, params.clearance_m)
+    if max_range_m is not None and f.shape[0]:
+        ends = np.hypot(*(f[None, :, :] - np.stack([s, g])[:, None, :]).transpose(2, 0, 1))
+        max_range_m = max(max_range_m, float(ends.max()) + abs(forward_m))
+    check = _Checker(f, limit, forward_m, params.clearance_m, max_range_m)
     found: FloatArray | None = None
     if float(np.hypot(*(g - s))) < 1e-9 or int(check(s[None], g[None])[0]) != 0:
         found = np.stack([s, g])
@@ -403,6 +678,18 @@ def plan_fov_path(
     if found is None:
         return None
     pts = found
+    if params.polish_piece_m > 0 and pts.shape[0] > 2:
+        pts = polish_fov_path(
+            pts,
+            f,
+            limit_rad=limit,
+            forward_m=forward_m,
+            clearance_m=params.clearance_m,
+            piece_m=params.polish_piece_m,
+            max_iter=params.polish_iters,
+            max_pieces=params.polish_max_pieces,
+            max_range_m=max_range_m,
+        )
     dirs = check(pts[:-1], pts[1:])
     seg = pts[1:] - pts[:-1]
     heading = np.arctan2(seg[:, 1], seg[:, 0]) + np.where(dirs < 0, math.pi, 0.0)
@@ -419,4 +706,152 @@ def plan_fov_path(
         headings_rad=wrap_angle(heading),
         directions=dirs.astype(np.int64),
         length_m=length,
+    )
+
+
+@dataclass(frozen=True, kw_only=True)
+class ReferenceParams:
+    """Parameters of :func:`reference_fov_path_length`.
+
+    Attributes:
+        planner: the planner of the first polyline (its grid, plan margin and clearance;
+            use the controller's, so that the reference has the plan's constraints).
+        first_piece_m: piece length of the first polish level, metres.
+        min_piece_m: the levels halve the piece length down to this, metres.
+        rel_tol: converged when a level shortens the path by less than this fraction.
+        max_iter: SLSQP iteration limit per level.
+        max_vertices: a level that would split the path into more vertices is not run.
+    """
+
+    planner: PlannerParams = field(default_factory=PlannerParams)
+    first_piece_m: float = 0.4
+    min_piece_m: float = 0.1
+    rel_tol: float = 0.02
+    max_iter: int = 100
+    max_vertices: int = 160
+
+    def __post_init__(self) -> None:
+        if not 0 < self.min_piece_m <= self.first_piece_m:
+            raise ConfigError(
+                f"need 0 < min_piece_m ({self.min_piece_m}) <= first_piece_m ({self.first_piece_m})"
+            )
+        if not 0 < self.rel_tol < 1:
+            raise ConfigError(f"rel_tol must be in (0, 1), got {self.rel_tol}")
+        if self.max_iter < 1 or self.max_vertices < 3:
+            raise ConfigError("max_iter must be >= 1 and max_vertices >= 3")
+
+
+@dataclass(frozen=True, kw_only=True)
+class ReferenceLength:
+    """A tight upper bound on the shortest FOV-feasible path, with its convergence record.
+
+    Attributes:
+        length_m: the shortest feasible polyline found, metres (an upper bound on the
+            optimum under the same constraints).
+        piece_m: (K,) piece length per level, metres; 0 for the planner's polyline.
+        lengths_m: (K,) length after each level, metres (non-increasing).
+        n_vertices: (K,) vertices after each level.
+        converged: the last level shortened the path by less than ``rel_tol`` (True for a
+            feasible straight line, which is optimal).
+    """
+
+    length_m: float
+    piece_m: tuple[float, ...]
+    lengths_m: tuple[float, ...]
+    n_vertices: tuple[int, ...]
+    converged: bool
+
+    @property
+    def last_change_rel(self) -> float:
+        """Return the relative shortening of the last level (0 with a single level)."""
+        if len(self.lengths_m) < 2 or self.lengths_m[-1] <= 0:
+            return 0.0
+        return (self.lengths_m[-2] - self.lengths_m[-1]) / self.lengths_m[-1]
+
+    @property
+    def extrapolated_m(self) -> float:
+        """Return the length extrapolated to zero piece length, metres: an estimate only.
+
+        The excess over the optimum of the class shrinks about linearly with the piece
+        length, and the last two polish levels halve it, so the optimum is about
+        ``L_K - (L_{K-1} - L_K)`` (Richardson). Not a bound; the last length when fewer
+        than two polish levels ran.
+        """
+        if len(self.lengths_m) < 3 or self.piece_m[-2] != 2 * self.piece_m[-1]:
+            return self.lengths_m[-1]
+        return 2 * self.lengths_m[-1] - self.lengths_m[-2]
+
+
+def reference_fov_path_length(
+    start_xy: ArrayLike,
+    goal_xyt: ArrayLike,
+    features_xy: ArrayLike,
+    *,
+    delta_rad: float,
+    forward_m: float,
+    params: ReferenceParams,
+) -> ReferenceLength | None:
+    """Return a converged upper bound on the shortest FOV-feasible path (see the module doc).
+
+    The planner (:func:`plan_fov_path` with ``params.planner``, its polish off, so that the
+    first level is the grid search's polyline) gives a feasible polyline;
+    :func:`polish_fov_path` then shortens it at piece lengths ``first_piece_m``,
+    ``first_piece_m / 2``, ... down to ``min_piece_m``, each level starting from the last,
+    until a level shortens it by less than ``rel_tol``. The bearing limit is the plan's,
+    ``delta - params.planner.plan_margin_rad``, and the clearance the planner's: the bound is
+    on the optimum of the problem the controller's plan solves (a slightly tighter one than
+    ``|beta| <= delta`` alone). Every level is a feasible path, so ``length_m`` is an upper
+    bound whatever the convergence; it approaches the optimum of the route (homotopy class)
+    that the grid search picked.
+
+    Args:
+        start_xy: (2,) start axle position in the goal frame, metres.
+        goal_xyt: (3,) goal pose, usually ``(0, 0, 0)``.
+        features_xy: (N, 2) features, metres.
+        delta_rad: usable half FOV ``Delta``, radians.
+        forward_m: camera offset ``d``, metres.
+        params: reference parameters.
+
+    Returns:
+        The reference, or None when the planner finds no feasible polyline.
+    """
+    plan = plan_fov_path(
+        start_xy,
+        goal_xyt,
+        features_xy,
+        delta_rad=delta_rad,
+        forward_m=forward_m,
+        params=replace(params.planner, polish_piece_m=0.0),
+    )
+    if plan is None:
+        return None
+    f = np.asarray(features_xy, dtype=np.float64).reshape(-1, 2)
+    p = plan.waypoints_xy
+    pieces, lengths, verts = [0.0], [plan.length_m], [int(p.shape[0])]
+    converged = p.shape[0] <= 2  # a feasible straight line is the shortest path of all
+    piece = params.first_piece_m
+    while not converged and piece >= params.min_piece_m * (1 - 1e-9):
+        if _subdivide(p, piece).shape[0] > params.max_vertices:
+            logger.debug("reference: %.3f m pieces exceed %d vertices", piece, params.max_vertices)
+            break
+        p = polish_fov_path(
+            p,
+            f,
+            limit_rad=delta_rad - params.planner.plan_margin_rad,
+            forward_m=forward_m,
+            clearance_m=params.planner.clearance_m,
+            piece_m=piece,
+            max_iter=params.max_iter,
+        )
+        pieces.append(piece)
+        lengths.append(_polyline_length(p))
+        verts.append(int(p.shape[0]))
+        converged = len(lengths) >= 3 and lengths[-2] - lengths[-1] < params.rel_tol * lengths[-1]
+        piece *= 0.5
+    return ReferenceLength(
+        length_m=lengths[-1],
+        piece_m=tuple(pieces),
+        lengths_m=tuple(lengths),
+        n_vertices=tuple(verts),
+        converged=converged,
     )

@@ -15,7 +15,10 @@ convex functional of ``psi(u)`` under the cone constraint, and its minimiser sat
 logarithmic spiral (T, the cone edge, length ``|d rho| / cos(Delta)``) near it. So each piece is
 S, T or S-T (approaching; T-S receding), solved exactly by a bisection on the line's distance
 to the feature; the minimum radius ``rho_m`` of the path and the split of the polar-angle change
-between the two pieces are searched on a grid, both ways round the feature. Every candidate is
+between the two pieces are searched on a grid, both ways round the feature (for each ``rho_m``
+the split grid spans only the fractions both pieces can reach, ``psi <= tan(Delta) ln(r /
+rho_m)`` each, then a golden-section search refines it: on a fixed grid over ``[0, 1]`` that
+sliver is often missed, which overestimated the optimum by up to 9 %). Every candidate is
 a feasible path, so the result is an *upper bound* on the true optimum; it is the optimum up to
 the grid resolution if the optimal path approaches and then recedes at most once, which holds
 for the words S, T, ST, TS, T*T, ST*TS of Bhattacharya et al. (paths that recede first and then
@@ -146,21 +149,43 @@ def shortest_fov_path_length(
     a1 = math.atan2(g[1] - f[1], g[0] - f[0])
     phi = abs(math.remainder(a1 - a0, 2 * math.pi))
     r_top = min(r0, r1)
+    k = math.tan(delta_rad)
     best = math.inf
     for turn in (phi, 2 * math.pi - phi):
-        # Coarse grid on (log rho_m, split), then two local refinements around the best cell.
-        lr_lo, lr_hi, f_lo, f_hi = math.log(1e-3), 0.0, 0.0, 1.0
-        for _ in range(3):
+        # Grid on log rho_m, zoomed twice around the best cell. For each rho_m the split
+        # grid spans only the fractions that both pieces can reach (a spiral turns the
+        # most: psi <= tan(D) ln(r / rho_m)); where it is a thin sliver, a fixed grid on
+        # [0, 1] would miss it.
+        lr_lo, lr_hi = math.log(1e-3), 0.0
+        for level in range(3):
             lr = np.linspace(lr_lo, lr_hi, n_radius)
             r_m = np.minimum(r_top * np.exp(lr), r_top)[:, None]
-            frac = np.linspace(f_lo, f_hi, n_split)[None, :]
+            f_lo = np.clip(1 - k * np.log(r1 / r_m) / turn, 0.0, 1.0)
+            f_hi = np.clip(k * np.log(r0 / r_m) / turn, 0.0, 1.0)
+            t = np.linspace(0.0, 1.0, n_split)[None, :]
+            frac = f_lo + t * np.maximum(f_hi - f_lo, 0.0)
             cost = _piece_length(np.array(r0), r_m, frac * turn, delta_rad) + _piece_length(
                 np.array(r1), r_m, (1 - frac) * turn, delta_rad
             )
+            cost = np.where(f_hi >= f_lo, cost, np.inf)
             i, j = np.unravel_index(int(np.argmin(cost)), cost.shape)
             best = min(best, float(cost[i, j]))
+            if not math.isfinite(best):
+                break
+            # golden-section search on the split around the best grid cell (last level)
+            if level == 2:
+                dt = 1.0 / (n_split - 1)
+                a, b = max(t[0, j] - dt, 0.0), min(t[0, j] + dt, 1.0)
+                lo_i, width = float(f_lo[i, 0]), max(float(f_hi[i, 0] - f_lo[i, 0]), 0.0)
+                gr = (math.sqrt(5) - 1) / 2
+                for _ in range(30):
+                    x = np.array([b - gr * (b - a), a + gr * (b - a)])
+                    fx = lo_i + x * width
+                    cx = _piece_length(np.array(r0), r_m[i], fx * turn, delta_rad) + (
+                        _piece_length(np.array(r1), r_m[i], (1 - fx) * turn, delta_rad)
+                    )
+                    best = min(best, float(np.min(cx)))
+                    a, b = (a, float(x[1])) if cx[0] <= cx[1] else (float(x[0]), b)
             dl = 2 * (lr_hi - lr_lo) / (n_radius - 1)
-            df = 2 * (f_hi - f_lo) / (n_split - 1)
             lr_lo, lr_hi = max(lr[i] - dl, math.log(1e-6)), min(lr[i] + dl, 0.0)
-            f_lo, f_hi = max(frac[0, j] - df, 0.0), min(frac[0, j] + df, 1.0)
     return best
