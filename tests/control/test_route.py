@@ -138,13 +138,14 @@ def test_leg_features_keeps_features_in_view_at_both_ends() -> None:
     np.testing.assert_array_equal(acq.landmark_id, np.arange(6))
 
 
-def test_leg_features_drops_features_beyond_the_depth_limit_at_either_end() -> None:
-    # a wall 6 m ahead of the goal (camera depth 5.9 m there), the anchor 1.5 m behind it
+def test_leg_features_drops_features_beyond_the_range_limit_at_either_end() -> None:
+    # a wall 6 m ahead of the goal (5.90-5.93 m from the camera there, the features spread
+    # +-0.6 m), the anchor 1.5 m behind it (7.40-7.43 m)
     goal = _goal(np.array([1.0, 2.0, 0.5]), _wall_feats(), True)
     behind = compose(goal.world_T_goal, np.array([-1.5, 0.1, 0.0]))
     depth_goal = 6.0 - FWD_M
 
-    def kept(anchor: np.ndarray, max_depth_m: float) -> np.ndarray:
+    def kept(anchor: np.ndarray, max_range_m: float) -> np.ndarray:
         leg = leg_features(
             goal,
             anchor,
@@ -153,12 +154,12 @@ def test_leg_features_drops_features_beyond_the_depth_limit_at_either_end() -> N
             forward_m=FWD_M,
             clearance_m=CLEAR_M,
             max_features=12,
-            max_depth_m=max_depth_m,
+            max_range_m=max_range_m,
         )
         return leg.landmark_id
 
-    # the far end of the leg is the anchor (about 1.5 m deeper): a limit between the two
-    # depths keeps none, one beyond the anchor's depth keeps all
+    # the far end of the leg is the anchor (about 1.5 m farther): a limit between the two
+    # ranges keeps none, one beyond the anchor's keeps all
     assert kept(behind, depth_goal + 0.75).shape[0] == 0
     np.testing.assert_array_equal(kept(behind, depth_goal + 1.6), np.arange(6))
     # at the goal itself (rotation only): a limit just short of the wall keeps none

@@ -100,6 +100,8 @@ class HybridParams:
         delta_rad: usable half horizontal FOV ``Delta`` (see
             :func:`vslam_fg.control.fov.fov_half_angle_rad`), radians.
         forward_m: camera offset ``d`` ahead of the axle, metres.
+        max_range_m: the planned path keeps every feature within this distance of the
+            camera (the camera's depth range less a margin; None: no limit), metres.
         safety_rad: the FOV filter keeps bearings within ``Delta - safety``, radians.
         hysteresis_rad: kept for compatibility and validated, no longer used: SPIRAL is
             latched to the end of its stage (see the module docstring), radians.
@@ -129,6 +131,7 @@ class HybridParams:
     planner: PlannerParams = field(default_factory=PlannerParams)
     delta_rad: float = math.radians(25.0)
     forward_m: float = 0.0
+    max_range_m: float | None = None
     safety_rad: float = math.radians(0.25)
     hysteresis_rad: float = math.radians(0.5)
     k_rot_per_s: float = 3.0
@@ -155,6 +158,8 @@ class HybridParams:
     def __post_init__(self) -> None:
         if not 0 < self.delta_rad < math.pi / 2:
             raise ConfigError(f"delta_rad must be in (0, pi/2), got {self.delta_rad}")
+        if self.max_range_m is not None and not self.max_range_m > 0:
+            raise ConfigError(f"max_range_m must be positive or None, got {self.max_range_m}")
         if not 0 <= self.safety_rad + self.hysteresis_rad < self.planner.plan_margin_rad:
             raise ConfigError(
                 "safety_rad + hysteresis_rad must be >= 0 and below planner.plan_margin_rad, "
@@ -404,6 +409,7 @@ def _replanned(
         delta_rad=params.delta_rad,
         forward_m=params.forward_m,
         params=params.planner,
+        max_range_m=params.max_range_m,
     )
     if plan is None:
         logger.warning("no FOV-feasible plan from %s; falling back to the nominal law", pose)

@@ -25,6 +25,7 @@ only when no larger set has a plan.
 
 from __future__ import annotations
 
+import dataclasses
 import heapq
 import itertools
 import logging
@@ -140,19 +141,19 @@ def _goal_candidates(
     *,
     limit_rad: float,
     forward_m: float,
-    max_depth_m: float | None = None,
+    max_range_m: float | None = None,
 ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, NDArray[np.bool_]]:
     """Return what the leg tests share: the goal features in the goal frame (N, 2), the anchor
     in the world (3,) and in the goal frame (3,), the bearings at the goal (N,), and the
-    features in view at the goal (``|beta| <= limit_rad``, and a camera depth of at most
-    ``max_depth_m`` when given) and seen at the anchor (N,)."""
+    features in view at the goal (``|beta| <= limit_rad``, and at most ``max_range_m`` from
+    the camera when given) and seen at the anchor (N,)."""
     feats = sub.features_goal_xy()
     anchor_w = np.asarray(anchor_xyt, np.float64).reshape(3)
     anchor = between(sub.world_T_goal, anchor_w)
     beta_g, rho_g = feature_bearings(np.zeros(3), feats, forward_m)
     ok = np.abs(beta_g) <= limit_rad
-    if max_depth_m is not None:
-        ok &= rho_g * np.cos(beta_g) <= max_depth_m
+    if max_range_m is not None:
+        ok &= rho_g <= max_range_m
     if anchor_ids is not None:
         ok &= np.isin(sub.landmark_id, np.asarray(anchor_ids, np.int64))
     return feats, anchor_w, anchor, beta_g, ok
@@ -163,13 +164,13 @@ def _in_view_at(
     feats: FloatArray,
     forward_m: float,
     limit_rad: float,
-    max_depth_m: float | None,
+    max_range_m: float | None,
 ) -> NDArray[np.bool_]:
-    """Tell which features lie within ``limit_rad`` (and ``max_depth_m`` of camera depth)."""
+    """Tell which features lie within ``limit_rad`` (and ``max_range_m`` of the camera)."""
     beta, rho = feature_bearings(goal_T_robot_xyt, feats, forward_m)
     ok = np.abs(beta) <= limit_rad
-    if max_depth_m is not None:
-        ok &= rho * np.cos(beta) <= max_depth_m
+    if max_range_m is not None:
+        ok &= rho <= max_range_m
     return np.asarray(ok, dtype=np.bool_)
 
 
@@ -190,7 +191,7 @@ def leg_features(
     clearance_m: float,
     max_features: int,
     evidence: Evidence | None = None,
-    max_depth_m: float | None = None,
+    max_range_m: float | None = None,
 ) -> SubGoal:
     """Keep the goal features that one straight leg from ``anchor`` to the goal keeps in view.
 
@@ -213,11 +214,12 @@ def leg_features(
         clearance_m: least distance of the axle path from a feature, metres.
         max_features: most features kept (the most central at the goal).
         evidence: occlusion test along the segment (None: none).
-        max_depth_m: farthest camera depth (distance along the optical axis) of a kept
-            feature at both ends of the segment and at the goal, metres (None: no limit).
-            On a segment at constant heading the depth is linear in the distance driven,
-            and during a rotation in place it is ``rho cos(beta)`` with ``beta`` monotone
-            in the heading, so the ends suffice here too.
+        max_range_m: farthest distance of a kept feature from the camera at both ends of
+            the segment and at the goal, metres (None: no limit; the camera's depth limit is
+            implied, depth <= range). Along a segment at constant heading the camera moves
+            on a line, so the distance is convex and the ends suffice; during a rotation in
+            place it grows with the angle between the optical axis and the feature, which is
+            monotone in the heading, so the ends suffice there too.
 
     Returns:
         The goal restricted to those features (possibly none).
@@ -228,14 +230,14 @@ def leg_features(
         anchor_ids,
         limit_rad=limit_rad,
         forward_m=forward_m,
-        max_depth_m=max_depth_m,
+        max_range_m=max_range_m,
     )
     if evidence is not None and bool(np.any(ok)):
         idx = np.flatnonzero(ok)
         ok[idx] = evidence(sub.landmark_id[idx], anchor_w[:2], sub.world_T_goal[:2])
     seg_len = float(np.hypot(anchor[0], anchor[1]))
     if seg_len < 1e-3:
-        ok &= _in_view_at(anchor, feats, forward_m, limit_rad, max_depth_m)
+        ok &= _in_view_at(anchor, feats, forward_m, limit_rad, max_range_m)
     else:
         # clearance: distance of each feature from the axle segment anchor -> goal (origin)
         u = -anchor[:2] / seg_len
@@ -248,7 +250,7 @@ def leg_features(
             ends_ok = np.ones_like(ok)
             for xy in (anchor[:2], np.zeros(2)):
                 pose = np.array([xy[0], xy[1], heading])
-                ends_ok &= _in_view_at(pose, feats, forward_m, limit_rad, max_depth_m)
+                ends_ok &= _in_view_at(pose, feats, forward_m, limit_rad, max_range_m)
             good = ok & ends_ok
             if int(good.sum()) > int(best.sum()):
                 best = good
@@ -310,7 +312,7 @@ def turn_at_goal(
     min_features: int,
     max_features: int,
     evidence: Evidence,
-    max_depth_m: float | None = None,
+    max_range_m: float | None = None,
 ) -> tuple[SubGoal, SubGoal] | None:
     """Reach a goal whose features the leg cannot keep: drive to its position, then turn.
 
@@ -333,7 +335,7 @@ def turn_at_goal(
     anchor = np.asarray(anchor_xyt, np.float64).reshape(3)
     goal_xy = sub.world_T_goal[:2]
     _, _, _, beta_g, inside = _goal_candidates(
-        sub, anchor, None, limit_rad=limit_rad, forward_m=forward_m, max_depth_m=max_depth_m
+        sub, anchor, None, limit_rad=limit_rad, forward_m=forward_m, max_range_m=max_range_m
     )
     gi = np.flatnonzero(inside & evidence(sub.landmark_id, goal_xy, goal_xy))
     # the goal image may hold fewer than min_features usable ones: the turn keeps what it has
@@ -367,7 +369,7 @@ def turn_at_goal(
             clearance_m=clearance_m,
             max_features=max_features,
             evidence=evidence,
-            max_depth_m=max_depth_m,
+            max_range_m=max_range_m,
         )
         if best is None or leg.landmark_id.shape[0] > best.landmark_id.shape[0]:
             best = leg
@@ -389,7 +391,7 @@ def select_legs(
     max_leg_m: float,
     evidence: Evidence | None = None,
     pool: SubGoal | None = None,
-    max_depth_m: float | None = None,
+    max_range_m: float | None = None,
 ) -> list[SubGoal]:
     """Choose the route nodes to servo through: each leg one straight, FOV-feasible segment.
 
@@ -416,8 +418,8 @@ def select_legs(
             split by :func:`turn_at_goal`.
         pool: features :func:`turn_at_goal` may servo on (e.g. every mapped landmark;
             None: the previous node's image).
-        max_depth_m: farthest camera depth of a leg's features (:func:`leg_features`;
-            None: no limit).
+        max_range_m: farthest distance of a leg's features from the camera
+            (:func:`leg_features`; None: no limit).
 
     Returns:
         The sub-goals; the last one is the last candidate, marked ``final``.
@@ -444,7 +446,7 @@ def select_legs(
                 clearance_m=clearance_m,
                 max_features=max_features,
                 evidence=evidence,
-                max_depth_m=max_depth_m,
+                max_range_m=max_range_m,
             )
             if leg.landmark_id.shape[0] >= min_features:
                 chosen = (j, leg)
@@ -460,7 +462,7 @@ def select_legs(
                 min_features=min_features,
                 max_features=max_features,
                 evidence=evidence,
-                max_depth_m=max_depth_m,
+                max_range_m=max_range_m,
             )
             if turn is not None:
                 log.info("route: node %d reached by a straight leg, then a turn in place", i)
@@ -519,7 +521,9 @@ def _plan_exists(sub: SubGoal, world_T_robot: FloatArray, params: HybridParams) 
         sub.features_goal_xy(),
         delta_rad=params.delta_rad,
         forward_m=params.forward_m,
-        params=params.planner,
+        # the polish never changes whether a plan exists: skip it here
+        params=dataclasses.replace(params.planner, polish_piece_m=0.0),
+        max_range_m=params.max_range_m,
     )
     return plan is not None
 
@@ -606,6 +610,7 @@ def rescue_subgoals(
             clearance_m=clearance,
             max_features=n_max,
             evidence=evidence,
+            max_range_m=params.max_range_m,
         )
         for qa in (straight, acquire(q)):
             if qa.landmark_id.shape[0] < min_features or not _plan_exists(qa, robot, params):

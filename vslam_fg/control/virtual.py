@@ -202,7 +202,7 @@ def choose_alpha(
     *,
     evidence: Evidence | None = None,
     limit_rad: float | None = None,
-    max_depth_m: float | None = None,
+    max_range_m: float | None = None,
 ) -> AlphaChoice | None:
     """Choose alpha (>= ``min_features`` virtually visible features) and the keyframe D.
 
@@ -214,12 +214,12 @@ def choose_alpha(
     none does, the rule without ``evidence`` decides. With ``limit_rad`` (the controller's
     usable half FOV), only features within that bearing at the goal can be in alpha: one
     nearer the image border is in the virtual image but no path holds it in view to the end
-    (it stays a spare); likewise one deeper than ``max_depth_m`` (near the camera's range
-    limit, it leaves the view as soon as the robot backs off). None when no keyframe
-    qualifies.
+    (it stays a spare); likewise one farther than ``max_range_m`` from the camera (near
+    the camera's depth limit, it leaves the view as soon as the robot backs off). None
+    when no keyframe qualifies.
     """
     view = virtual_view(maps, camera, mount, world_T_goal, params)
-    usable = usable_mask(view, mount, limit_rad, max_depth_m)
+    usable = usable_mask(view, mount, limit_rad, max_range_m)
     if int(usable.sum()) < params.min_features:
         return None
     goal = view.world_T_goal
@@ -266,7 +266,7 @@ def usable_mask(
     view: VirtualView,
     mount: CameraMount,
     limit_rad: float | None,
-    max_depth_m: float | None = None,
+    max_range_m: float | None = None,
 ) -> BoolArray:
     """Tell which features of a virtual view lie within ``limit_rad`` of the camera axis.
 
@@ -275,20 +275,20 @@ def usable_mask(
         mount: camera mount (the bearing is taken from the camera centre, ``forward_m``
             ahead of the axle).
         limit_rad: bearing limit, radians; None: no limit.
-        max_depth_m: farthest camera depth (along the optical axis), metres; None: no limit.
+        max_range_m: farthest distance from the camera, metres; None: no limit.
 
     Returns:
         (N,) booleans.
     """
     ok = np.ones(view.landmark_id.shape[0], dtype=np.bool_)
-    if limit_rad is None and max_depth_m is None:
+    if limit_rad is None and max_range_m is None:
         return ok
     rel = transform_points(inverse(view.world_T_goal), view.xyz_m[:, :2])
     beta, rho = feature_bearings(np.zeros(3), rel, mount.forward_m)
     if limit_rad is not None:
         ok &= np.abs(beta) <= limit_rad
-    if max_depth_m is not None:
-        ok &= rho * np.cos(beta) <= max_depth_m
+    if max_range_m is not None:
+        ok &= rho <= max_range_m
     return ok
 
 
@@ -329,11 +329,11 @@ def gamma_plan(
     *,
     evidence: Evidence | None = None,
     limit_rad: float | None = None,
-    max_depth_m: float | None = None,
+    max_range_m: float | None = None,
 ) -> VirtualPlan | None:
     """Plan the servoing to an unmapped goal: alpha directly, else via Gamma intermediates.
 
-    ``evidence``, ``limit_rad`` and ``max_depth_m`` are passed to :func:`choose_alpha`.
+    ``evidence``, ``limit_rad`` and ``max_range_m`` are passed to :func:`choose_alpha`.
 
     The Gamma planner steps from the goal towards the nearest keyframe, then (when that
     line gives no alpha) towards the next nearest, up to ``gamma_lines`` keyframes.
@@ -350,7 +350,7 @@ def gamma_plan(
         params,
         evidence=evidence,
         limit_rad=limit_rad,
-        max_depth_m=max_depth_m,
+        max_range_m=max_range_m,
     )
     if direct is not None:
         return VirtualPlan(
@@ -380,7 +380,7 @@ def gamma_plan(
                 params,
                 evidence=evidence,
                 limit_rad=limit_rad,
-                max_depth_m=max_depth_m,
+                max_range_m=max_range_m,
             )
             if alpha is None:
                 continue

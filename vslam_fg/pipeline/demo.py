@@ -59,7 +59,7 @@ from vslam_fg.pipeline.navigate import (
     SimRobot,
     goal_image_features,
     goal_limit_rad,
-    goal_max_depth_m,
+    goal_max_range_m,
     navigate_goals,
     plan_goal,
 )
@@ -402,7 +402,7 @@ def drive_goals_recorded(
                 p.virtual,
                 evidence=evidence,
                 limit_rad=goal_limit_rad(robot, p),
-                max_depth_m=goal_max_depth_m(robot, p),
+                max_range_m=goal_max_range_m(robot, p),
             )
             if plan is not None:
                 alpha_id = plan.subgoals[0].landmark_id.copy()

@@ -118,7 +118,7 @@ class NavParams:
         view_margin_deg: goal features must lie this far inside the controller's ``Delta``
             at the goal, degrees.
         depth_margin_m: goal features must lie at least this much nearer than the camera's
-            ``max_depth_m`` (along the optical axis) at the goal and at both ends of a
+            ``max_range_m`` (along the optical axis) at the goal and at both ends of a
             straight leg, metres.
         rescue: when a sub-goal has no FOV-feasible plan, replace it by a feature subset or
             a step-back pose from which a plan exists
@@ -186,7 +186,10 @@ def route_params(robot: RobotConfig, params: NavParams) -> RouteParams:
     """Return the controller parameters for a robot's camera and mount (final, intermediate)."""
     delta = fov_half_angle_rad(robot.camera, math.radians(params.fov_margin_deg))
     base = HybridParams(
-        delta_rad=delta, forward_m=robot.mount.forward_m, timeout_s=params.leg_timeout_s
+        delta_rad=delta,
+        forward_m=robot.mount.forward_m,
+        timeout_s=params.leg_timeout_s,
+        max_range_m=goal_max_range_m(robot, params),
     )
     return RouteParams(
         final=dataclasses.replace(
@@ -213,7 +216,7 @@ def goal_limit_rad(robot: RobotConfig, params: NavParams) -> float:
     return delta - math.radians(params.view_margin_deg)
 
 
-def goal_max_depth_m(robot: RobotConfig, params: NavParams) -> float:
+def goal_max_range_m(robot: RobotConfig, params: NavParams) -> float:
     """Return the farthest camera depth of a goal feature: the camera's less the margin, m.
 
     Raises:
@@ -238,7 +241,7 @@ def goal_image_features(
 
     A mapped goal: the mapped landmarks of its keyframe; an unmapped goal: its virtual image
     (:func:`vslam_fg.control.virtual.virtual_view`, the map's occlusion evidence at the goal);
-    both restricted to features within :func:`goal_limit_rad` and :func:`goal_max_depth_m`
+    both restricted to features within :func:`goal_limit_rad` and :func:`goal_max_range_m`
     at the goal. With fewer than
     ``min_features`` of them the goal is not servoable with that many features in view
     (eq. 2-3 needs 4): navigation still tries, and says so.
@@ -253,12 +256,12 @@ def goal_image_features(
         (K,) landmark ids.
     """
     lim = goal_limit_rad(robot, params)
-    far = goal_max_depth_m(robot, params)
+    far = goal_max_range_m(robot, params)
     if goal.key is not None:
         sub = keyframe_subgoal(maps, goal.key, final=True)
         ids, xy = sub.landmark_id, sub.features_goal_xy()
         beta, rho = feature_bearings(np.zeros(3), xy, robot.mount.forward_m)
-        return ids[(np.abs(beta) <= lim) & (rho * np.cos(beta) <= far)]
+        return ids[(np.abs(beta) <= lim) & (rho <= far)]
     view = virtual_view(maps, robot.camera, robot.mount, goal.world_T_goal, params.virtual)
     return view.landmark_id[usable_mask(view, robot.mount, lim, far)]
 
@@ -696,7 +699,7 @@ def plan_goal(
     )
     info: dict[str, Any] = {"start_keyframe": start}
     lim = goal_limit_rad(robot, params)
-    far = goal_max_depth_m(robot, params)
+    far = goal_max_range_m(robot, params)
     clearance = HybridParams().planner.clearance_m
     # every mapped landmark, for legs split into a drive and a turn (occlusion evidence)
     pool = SubGoal(
@@ -718,7 +721,7 @@ def plan_goal(
             max_leg_m=params.max_leg_m,
             evidence=evidence,
             pool=pool,
-            max_depth_m=far,
+            max_range_m=far,
         )
 
     def route(target: int) -> list[SubGoal]:
@@ -749,7 +752,7 @@ def plan_goal(
         params.virtual,
         evidence=evidence,
         limit_rad=lim,
-        max_depth_m=far,
+        max_range_m=far,
     )
     if plan is None:
         raise ConfigError(f"no virtual image with >= 4 features for goal {goal.world_T_goal}")
