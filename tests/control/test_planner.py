@@ -8,7 +8,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from vslam_fg.control.fov import feature_bearings
+from vslam_fg.control.fov import feature_bearings, vertical_min_depth
 from vslam_fg.control.planner import (
     FovPlan,
     PlannerParams,
@@ -20,6 +20,7 @@ from vslam_fg.control.planner import (
 )
 from vslam_fg.control.shortest import shortest_fov_path_length
 from vslam_fg.errors import ConfigError
+from vslam_fg.geometry.camera import CameraMount, PinholeCamera
 
 DELTA_RAD = math.radians(25.0)
 FEATS = np.array([[3.0, 0.0], [2.5, 0.4], [3.5, -0.4]])
@@ -175,3 +176,47 @@ def test_range_limit_holds_at_every_vertex() -> None:
             for p in (pts[k], pts[k + 1]):
                 _, rho = feature_bearings(np.array([p[0], p[1], h[k]]), FEATS, 0.1)
                 assert float(rho.max()) <= bound + 1e-9
+
+
+def test_vertical_min_depth_known_answers_and_segment_check() -> None:
+    cam = PinholeCamera(
+        fx_px=686.0, fy_px=686.0, cx_px=320.0, cy_px=240.0, width_px=640, height_px=480
+    )
+    mount = CameraMount(forward_m=0.1, height_m=0.3)
+    # 0.9 m above the camera: y = 686 * 0.9 / p3 <= 240 px; 0.2 m below: <= 240 px too;
+    # at the camera's height the camera's own least depth (0.1 m) is the floor
+    got = vertical_min_depth(cam, mount, np.array([1.2, 0.1, 0.3]))
+    np.testing.assert_allclose(got, [686.0 * 0.9 / 240.0, 686.0 * 0.2 / 240.0, 0.1], rtol=1e-12)
+    with_margin = vertical_min_depth(cam, mount, np.array([1.2]), margin_px=40.0)
+    np.testing.assert_allclose(with_margin, [686.0 * 0.9 / 200.0], rtol=1e-12)
+    # driving forwards from 5 m to 2 m in front of a feature: the end's depth is 1.9 m
+    a, b, feat = np.array([[-5.0, 0.0]]), np.array([[-2.0, 0.0]]), np.array([[0.0, 0.0]])
+    assert segment_directions(a, b, feat, DELTA_RAD, 0.1, 0.3, None, [1.85])[0] == 1
+    assert segment_directions(a, b, feat, DELTA_RAD, 0.1, 0.3, None, [1.95])[0] == 0
+
+
+def test_plan_keeps_the_least_depths_at_every_vertex() -> None:
+    pp = PlannerParams()
+    start = (1.0, 1.5)
+    need = np.array([2.0, 2.0, 2.0])
+    plan = plan_fov_path(
+        start,
+        np.zeros(3),
+        FEATS,
+        delta_rad=DELTA_RAD,
+        forward_m=0.1,
+        params=pp,
+        min_depth_m=need,
+    )
+    assert plan is not None
+    _assert_feasible(plan, FEATS, 0.1, pp)
+    pts, h = plan.waypoints_xy, plan.headings_rad
+    # the limit, relaxed where an end of the path is nearer (start 2.0-2.5 m, goal 2.5-3.5 m)
+    ends = np.hypot(
+        *(FEATS[None, :, :] - np.stack([pts[0], pts[-1]])[:, None, :]).transpose(2, 0, 1)
+    )
+    lim = np.minimum(need, (ends.min(axis=0) - 0.1) * math.cos(DELTA_RAD - pp.plan_margin_rad))
+    for k in range(h.size):
+        for p in (pts[k], pts[k + 1]):
+            beta, rho = feature_bearings(np.array([p[0], p[1], h[k]]), FEATS, 0.1)
+            assert np.all(rho * np.cos(beta) >= lim - 1e-9)

@@ -35,7 +35,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from vslam_fg.errors import ConfigError
-from vslam_fg.geometry.camera import PinholeCamera
+from vslam_fg.geometry.camera import CameraMount, PinholeCamera
 from vslam_fg.geometry.se2 import wrap_angle
 
 FloatArray = NDArray[np.float64]
@@ -60,6 +60,38 @@ def fov_half_angle_rad(camera: PinholeCamera, margin_rad: float) -> float:
             f"{min(left, -right)} rad"
         )
     return delta
+
+
+def vertical_min_depth(
+    camera: PinholeCamera, mount: CameraMount, z_m: ArrayLike, margin_px: float = 0.0
+) -> FloatArray:
+    """Return the least depth at which points of given heights lie inside the image rows.
+
+    Eq. (1) ``y = alpha_y h / p3`` with ``h`` the height above the camera: a point
+    ``h > 0`` above it is inside the rows (``margin_px`` from the border) when
+    ``p3 >= alpha_y h / (cy - margin)``, one below when ``p3 >= alpha_y |h| / (H - margin - cy)``.
+    The camera's ``min_depth_m`` is the floor. The 2-D controller keeps these depths on its
+    plans: the vertical field of view becomes a least depth per feature.
+
+    Args:
+        camera: intrinsics (``fy_px``, ``cy_px``, ``height_px``, ``min_depth_m``).
+        mount: camera mount (``height_m`` above the floor).
+        z_m: (N,) point heights above the floor, metres.
+        margin_px: image border that counts as out of view, pixels.
+
+    Returns:
+        (N,) least depths along the optical axis, metres.
+
+    Raises:
+        ConfigError: if the margin leaves no image rows above or below the centre.
+    """
+    up = camera.cy_px - margin_px
+    down = camera.height_px - margin_px - camera.cy_px
+    if not (up > 0 and down > 0):
+        raise ConfigError(f"margin {margin_px} px leaves no image rows around cy")
+    h = np.asarray(z_m, dtype=np.float64).reshape(-1) - mount.height_m
+    depth = np.where(h > 0, camera.fy_px * h / up, -camera.fy_px * h / down)
+    return np.asarray(np.maximum(depth, camera.min_depth_m), dtype=np.float64)
 
 
 def feature_bearings(

@@ -400,7 +400,12 @@ def track_command(
 
 
 def _replanned(
-    state: HybridState, pose: FloatArray, feats: FloatArray, params: HybridParams, t: float
+    state: HybridState,
+    pose: FloatArray,
+    feats: FloatArray,
+    params: HybridParams,
+    t: float,
+    min_depth_m: FloatArray | None = None,
 ) -> HybridState:
     plan = plan_fov_path(
         pose[:2],
@@ -410,6 +415,7 @@ def _replanned(
         forward_m=params.forward_m,
         params=params.planner,
         max_range_m=params.max_range_m,
+        min_depth_m=min_depth_m,
     )
     if plan is None:
         logger.warning("no FOV-feasible plan from %s; falling back to the nominal law", pose)
@@ -434,6 +440,7 @@ def hybrid_step(
     cov: ArrayLike | None,
     dt_s: float,
     params: HybridParams,
+    min_depth_m: ArrayLike | None = None,
 ) -> tuple[HybridState, ControlOutput]:
     """Advance the supervisor by one step: pure function of the state and the inputs.
 
@@ -444,12 +451,16 @@ def hybrid_step(
         cov: optional 3x3 covariance of the pose ``(x, y, theta)``.
         dt_s: control period, seconds.
         params: supervisor parameters.
+        min_depth_m: (N,) least depth of each feature along the optical axis that the plans
+            keep (the vertical field of view, :func:`vslam_fg.control.fov.vertical_min_depth`;
+            None: none), metres.
 
     Returns:
         The new state and the command to apply during the next ``dt``.
     """
     pose = np.asarray(goal_T_robot_xyt, dtype=np.float64).reshape(3)
     feats = np.asarray(features_goal_xy, dtype=np.float64).reshape(-1, 2)
+    md = None if min_depth_m is None else np.asarray(min_depth_m, dtype=np.float64).reshape(-1)
     if feats.shape[0] == 0:
         raise ConfigError("the hybrid controller needs at least one feature")
     t = state.t_s + dt_s
@@ -483,7 +494,7 @@ def hybrid_step(
     if scale == 0.0:
         return finish(state, state.mode, 0.0, 0.0, status="refused", scale=0.0)
     v_cap = params.v_max_mps * scale
-    st = state if state.planned else _replanned(state, pose, feats, params, t)
+    st = state if state.planned else _replanned(state, pose, feats, params, t, md)
 
     mode = Mode.ROTATE
     v, w = 0.0, 0.0
@@ -498,7 +509,7 @@ def hybrid_step(
         # aligned, but the (estimated) position left the tolerance while turning in place
         # (slip, the camera offset, a new fix): plan again from here instead of holding the
         # heading forever; bounded by max_replans like every replan
-        st = _replanned(replace(st, aligning=False), pose, feats, params, t)
+        st = _replanned(replace(st, aligning=False), pose, feats, params, t, md)
         plan = st.plan
     if st.aligning or e <= params.pos_tol_m:
         st = replace(st, aligning=True)
@@ -532,7 +543,7 @@ def hybrid_step(
                 st = replace(st, best_left_m=left, t_progress_s=t)
             stalled = t - st.t_progress_s > params.stall_s
             if (stalled or abs(y) > params.max_dev_m) and st.n_replans < params.max_replans:
-                st = _replanned(replace(st, planned=True), pose, feats, params, t)
+                st = _replanned(replace(st, planned=True), pose, feats, params, t, md)
                 mode = Mode.ROTATE
             else:
                 v, w = track_command(left, y, e_h, s, v_cap, params)
@@ -608,10 +619,11 @@ class HybridController:
         cov: ArrayLike | None = None,
         *,
         dt_s: float,
+        min_depth_m: ArrayLike | None = None,
     ) -> ControlOutput:
         """Return the command for the current pose estimate; see :func:`hybrid_step`."""
         self.state, out = hybrid_step(
-            self.state, goal_T_robot_xyt, features_goal_xy, cov, dt_s, self.params
+            self.state, goal_T_robot_xyt, features_goal_xy, cov, dt_s, self.params, min_depth_m
         )
         return out
 

@@ -147,6 +147,7 @@ def _bearings_ok(
     limit_rad: float,
     d: float,
     max_range_m: float | None = None,
+    min_depth_m: FloatArray | None = None,
 ) -> NDArray[np.bool_]:
     """Tell, per row, whether every feature is within ``limit`` of the camera axis.
 
@@ -157,6 +158,8 @@ def _bearings_ok(
         limit_rad: bearing limit.
         d: camera offset ahead of the axle, metres.
         max_range_m: farthest distance of a feature from the camera, metres (None: any).
+        min_depth_m: (N,) least depth of each feature along the optical axis, metres (the
+            vertical field of view; None: any).
     """
     c, s = np.cos(heading_rad), np.sin(heading_rad)
     cx = p_xy[:, 0] + d * c
@@ -167,6 +170,8 @@ def _bearings_ok(
     ok = np.abs(beta) <= limit_rad
     if max_range_m is not None:
         ok &= np.hypot(dx, dy) <= max_range_m
+    if min_depth_m is not None:
+        ok &= c[:, None] * dx + s[:, None] * dy >= min_depth_m[None, :]
     out: NDArray[np.bool_] = np.all(ok, axis=1)
     return out
 
@@ -179,6 +184,7 @@ def segment_directions(
     forward_m: float,
     clearance_m: float,
     max_range_m: float | None = None,
+    min_depth_m: ArrayLike | None = None,
 ) -> IntArray:
     """Return, per segment, +1 if it can be driven forwards, -1 backwards, 0 if infeasible.
 
@@ -197,6 +203,9 @@ def segment_directions(
             (None: any). The camera moves on a straight line along the segment, so the
             distance to a point is convex along it and the ends suffice; the camera's depth
             limit is implied (depth <= range).
+        min_depth_m: (N,) least depth of each feature along the optical axis at both ends,
+            metres (None: any): the vertical field of view for a feature above or below the
+            camera. The depth is linear along the segment, so the ends suffice.
 
     Returns:
         (E,) int64 in {-1, 0, 1}.
@@ -204,6 +213,7 @@ def segment_directions(
     a = np.asarray(a_xy, dtype=np.float64).reshape(-1, 2)
     b = np.asarray(b_xy, dtype=np.float64).reshape(-1, 2)
     f = np.asarray(features_xy, dtype=np.float64).reshape(-1, 2)
+    md = None if min_depth_m is None else np.asarray(min_depth_m, dtype=np.float64).reshape(-1)
     ab = b - a
     length = np.hypot(ab[:, 0], ab[:, 1])
     h = np.arctan2(ab[:, 1], ab[:, 0])
@@ -218,8 +228,8 @@ def segment_directions(
     clear = np.all(np.hypot(qx, qy) >= clearance_m, axis=1) & (length > 0)
     out = np.zeros(a.shape[0], dtype=np.int64)
     for sign, hh in ((1, h), (-1, h + math.pi)):
-        ok = clear & _bearings_ok(a, hh, f, limit_rad, forward_m, max_range_m)
-        ok &= _bearings_ok(b, hh, f, limit_rad, forward_m, max_range_m)
+        ok = clear & _bearings_ok(a, hh, f, limit_rad, forward_m, max_range_m, md)
+        ok &= _bearings_ok(b, hh, f, limit_rad, forward_m, max_range_m, md)
         out = np.where(ok & (out == 0), sign, out)
     return out
 
@@ -277,13 +287,21 @@ class _Checker:
         d: float,
         clearance: float,
         max_range_m: float | None = None,
+        min_depth_m: FloatArray | None = None,
     ) -> None:
         self.feats, self.limit, self.d, self.clearance = feats, limit, d, clearance
-        self.max_range_m = max_range_m
+        self.max_range_m, self.min_depth_m = max_range_m, min_depth_m
 
     def __call__(self, a: FloatArray, b: FloatArray) -> IntArray:
         return segment_directions(
-            a, b, self.feats, self.limit, self.d, self.clearance, self.max_range_m
+            a,
+            b,
+            self.feats,
+            self.limit,
+            self.d,
+            self.clearance,
+            self.max_range_m,
+            self.min_depth_m,
         )
 
 
@@ -410,6 +428,7 @@ def polish_fov_path(
     tighten_rad: float = 1e-4,
     min_segment_m: float = 1e-3,
     max_range_m: float | None = None,
+    min_depth_m: ArrayLike | None = None,
 ) -> FloatArray:
     """Shorten a FOV-feasible polyline by moving all its vertices jointly; keep it feasible.
 
@@ -440,6 +459,8 @@ def polish_fov_path(
         max_range_m: farthest feature distance from the camera at every vertex, metres
             (None: any); enforced by the exact check only (an iterate beyond it is
             rejected, not steered).
+        min_depth_m: (N,) least feature depths along the optical axis, metres (None: any);
+            enforced by the exact check only, like ``max_range_m``.
 
     Returns:
         (M'+1, 2) feasible polyline with the same ends, no longer than the input.
@@ -451,7 +472,8 @@ def polish_fov_path(
         raise ConfigError(f"piece_m must be positive, got {piece_m}")
     pts = np.asarray(waypoints_xy, dtype=np.float64).reshape(-1, 2)
     f = np.asarray(features_xy, dtype=np.float64).reshape(-1, 2)
-    check = _Checker(f, limit_rad, forward_m, clearance_m, max_range_m)
+    md = None if min_depth_m is None else np.asarray(min_depth_m, dtype=np.float64).reshape(-1)
+    check = _Checker(f, limit_rad, forward_m, clearance_m, max_range_m, md)
     if max_pieces is not None:
         spare = max(max_pieces - (pts.shape[0] - 1), 1)
         piece_m = max(piece_m, _polyline_length(pts) / spare)
@@ -626,6 +648,7 @@ def plan_fov_path(
     forward_m: float,
     params: PlannerParams,
     max_range_m: float | None = None,
+    min_depth_m: ArrayLike | None = None,
 ) -> FovPlan | None:
     """Plan a short FOV-feasible polyline from ``start_xy`` to the goal position.
 
@@ -647,6 +670,12 @@ def plan_fov_path(
             angle between the optical axis and the feature, monotone in the heading). When
             the start or the goal is already farther (axle distance plus ``forward_m``),
             that distance is the limit: the path may not go farther than its ends.
+        min_depth_m: (N,) least depth of each feature along the optical axis anywhere on
+            the path, metres (the vertical field of view; None: any): checked at both ends of
+            every segment, which suffices on the segment (the depth is linear) and during
+            the rotations (``rho cos(beta)``, smallest at the largest ``|beta|``, an end). A
+            feature already nearer at the start or the goal (its axle distance less
+            ``forward_m``, times ``cos(limit)``) has that as its limit.
 
     Returns:
         The plan, or None if the search found no feasible path (then the start or the goal is
@@ -662,7 +691,15 @@ def plan_fov_path(
     if max_range_m is not None and f.shape[0]:
         ends = np.hypot(*(f[None, :, :] - np.stack([s, g])[:, None, :]).transpose(2, 0, 1))
         max_range_m = max(max_range_m, float(ends.max()) + abs(forward_m))
-    check = _Checker(f, limit, forward_m, params.clearance_m, max_range_m)
+    md: FloatArray | None = None
+    if min_depth_m is not None and f.shape[0]:
+        md = np.asarray(min_depth_m, dtype=np.float64).reshape(-1)
+        if md.shape[0] != f.shape[0]:
+            raise ConfigError(f"min_depth_m has {md.shape[0]} entries for {f.shape[0]} features")
+        ends = np.hypot(*(f[None, :, :] - np.stack([s, g])[:, None, :]).transpose(2, 0, 1))
+        near = (ends.min(axis=0) - abs(forward_m)) * math.cos(limit)
+        md = np.minimum(md, near)
+    check = _Checker(f, limit, forward_m, params.clearance_m, max_range_m, md)
     found: FloatArray | None = None
     if float(np.hypot(*(g - s))) < 1e-9 or int(check(s[None], g[None])[0]) != 0:
         found = np.stack([s, g])
@@ -689,6 +726,7 @@ def plan_fov_path(
             max_iter=params.polish_iters,
             max_pieces=params.polish_max_pieces,
             max_range_m=max_range_m,
+            min_depth_m=md,
         )
     dirs = check(pts[:-1], pts[1:])
     seg = pts[1:] - pts[:-1]

@@ -101,6 +101,31 @@ class SubGoal:
         )
 
 
+@dataclass(frozen=True, kw_only=True)
+class MinDepth:
+    """Least depth along the optical axis per landmark id (the vertical field of view).
+
+    Attributes:
+        landmark_id: (N,) sorted ids.
+        depth_m: (N,) their least depths, metres
+            (:func:`vslam_fg.control.fov.vertical_min_depth`); ids not listed get 0.
+    """
+
+    landmark_id: IntArray
+    depth_m: FloatArray
+
+    def __call__(self, landmark_id: ArrayLike) -> FloatArray:
+        """Return the least depths of the given ids, (K,) metres."""
+        ids = np.asarray(landmark_id, np.int64).reshape(-1)
+        out = np.zeros(ids.shape[0])
+        if self.landmark_id.shape[0] == 0 or ids.shape[0] == 0:
+            return out
+        pos = np.clip(np.searchsorted(self.landmark_id, ids), 0, self.landmark_id.shape[0] - 1)
+        hit = self.landmark_id[pos] == ids
+        out[hit] = self.depth_m[pos[hit]]
+        return out
+
+
 def _with_features(sub: SubGoal, keep: IntArray) -> SubGoal:
     """Return ``sub`` restricted to its features at the indices ``keep`` (others spare)."""
     drop = np.ones(sub.landmark_id.shape[0], dtype=bool)
@@ -142,11 +167,12 @@ def _goal_candidates(
     limit_rad: float,
     forward_m: float,
     max_range_m: float | None = None,
+    min_depth: MinDepth | None = None,
 ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, NDArray[np.bool_]]:
     """Return what the leg tests share: the goal features in the goal frame (N, 2), the anchor
     in the world (3,) and in the goal frame (3,), the bearings at the goal (N,), and the
-    features in view at the goal (``|beta| <= limit_rad``, and at most ``max_range_m`` from
-    the camera when given) and seen at the anchor (N,)."""
+    features in view at the goal (``|beta| <= limit_rad``, at most ``max_range_m`` from the
+    camera and at least their ``min_depth`` deep, when given) and seen at the anchor (N,)."""
     feats = sub.features_goal_xy()
     anchor_w = np.asarray(anchor_xyt, np.float64).reshape(3)
     anchor = between(sub.world_T_goal, anchor_w)
@@ -154,6 +180,8 @@ def _goal_candidates(
     ok = np.abs(beta_g) <= limit_rad
     if max_range_m is not None:
         ok &= rho_g <= max_range_m
+    if min_depth is not None:
+        ok &= rho_g * np.cos(beta_g) >= min_depth(sub.landmark_id)
     if anchor_ids is not None:
         ok &= np.isin(sub.landmark_id, np.asarray(anchor_ids, np.int64))
     return feats, anchor_w, anchor, beta_g, ok
@@ -165,12 +193,16 @@ def _in_view_at(
     forward_m: float,
     limit_rad: float,
     max_range_m: float | None,
+    min_depth_m: FloatArray | None = None,
 ) -> NDArray[np.bool_]:
-    """Tell which features lie within ``limit_rad`` (and ``max_range_m`` of the camera)."""
+    """Tell which features lie within ``limit_rad`` (and ``max_range_m`` of the camera, and
+    at least ``min_depth_m`` (N,) deep along the optical axis)."""
     beta, rho = feature_bearings(goal_T_robot_xyt, feats, forward_m)
     ok = np.abs(beta) <= limit_rad
     if max_range_m is not None:
         ok &= rho <= max_range_m
+    if min_depth_m is not None:
+        ok &= rho * np.cos(beta) >= min_depth_m
     return np.asarray(ok, dtype=np.bool_)
 
 
@@ -192,6 +224,7 @@ def leg_features(
     max_features: int,
     evidence: Evidence | None = None,
     max_range_m: float | None = None,
+    min_depth: MinDepth | None = None,
 ) -> SubGoal:
     """Keep the goal features that one straight leg from ``anchor`` to the goal keeps in view.
 
@@ -220,6 +253,9 @@ def leg_features(
             on a line, so the distance is convex and the ends suffice; during a rotation in
             place it grows with the angle between the optical axis and the feature, which is
             monotone in the heading, so the ends suffice there too.
+        min_depth: least depth per feature (the vertical field of view; None: none), at
+            both ends and at the goal: the depth is linear along the segment and
+            ``rho cos(beta)`` is smallest at the largest ``|beta|`` of a rotation, an end.
 
     Returns:
         The goal restricted to those features (possibly none).
@@ -231,13 +267,15 @@ def leg_features(
         limit_rad=limit_rad,
         forward_m=forward_m,
         max_range_m=max_range_m,
+        min_depth=min_depth,
     )
+    md = None if min_depth is None else min_depth(sub.landmark_id)
     if evidence is not None and bool(np.any(ok)):
         idx = np.flatnonzero(ok)
         ok[idx] = evidence(sub.landmark_id[idx], anchor_w[:2], sub.world_T_goal[:2])
     seg_len = float(np.hypot(anchor[0], anchor[1]))
     if seg_len < 1e-3:
-        ok &= _in_view_at(anchor, feats, forward_m, limit_rad, max_range_m)
+        ok &= _in_view_at(anchor, feats, forward_m, limit_rad, max_range_m, md)
     else:
         # clearance: distance of each feature from the axle segment anchor -> goal (origin)
         u = -anchor[:2] / seg_len
@@ -250,7 +288,7 @@ def leg_features(
             ends_ok = np.ones_like(ok)
             for xy in (anchor[:2], np.zeros(2)):
                 pose = np.array([xy[0], xy[1], heading])
-                ends_ok &= _in_view_at(pose, feats, forward_m, limit_rad, max_range_m)
+                ends_ok &= _in_view_at(pose, feats, forward_m, limit_rad, max_range_m, md)
             good = ok & ends_ok
             if int(good.sum()) > int(best.sum()):
                 best = good
@@ -313,6 +351,7 @@ def turn_at_goal(
     max_features: int,
     evidence: Evidence,
     max_range_m: float | None = None,
+    min_depth: MinDepth | None = None,
 ) -> tuple[SubGoal, SubGoal] | None:
     """Reach a goal whose features the leg cannot keep: drive to its position, then turn.
 
@@ -335,7 +374,13 @@ def turn_at_goal(
     anchor = np.asarray(anchor_xyt, np.float64).reshape(3)
     goal_xy = sub.world_T_goal[:2]
     _, _, _, beta_g, inside = _goal_candidates(
-        sub, anchor, None, limit_rad=limit_rad, forward_m=forward_m, max_range_m=max_range_m
+        sub,
+        anchor,
+        None,
+        limit_rad=limit_rad,
+        forward_m=forward_m,
+        max_range_m=max_range_m,
+        min_depth=min_depth,
     )
     gi = np.flatnonzero(inside & evidence(sub.landmark_id, goal_xy, goal_xy))
     # the goal image may hold fewer than min_features usable ones: the turn keeps what it has
@@ -370,6 +415,7 @@ def turn_at_goal(
             max_features=max_features,
             evidence=evidence,
             max_range_m=max_range_m,
+            min_depth=min_depth,
         )
         if best is None or leg.landmark_id.shape[0] > best.landmark_id.shape[0]:
             best = leg
@@ -392,6 +438,7 @@ def select_legs(
     evidence: Evidence | None = None,
     pool: SubGoal | None = None,
     max_range_m: float | None = None,
+    min_depth: MinDepth | None = None,
 ) -> list[SubGoal]:
     """Choose the route nodes to servo through: each leg one straight, FOV-feasible segment.
 
@@ -420,6 +467,7 @@ def select_legs(
             None: the previous node's image).
         max_range_m: farthest distance of a leg's features from the camera
             (:func:`leg_features`; None: no limit).
+        min_depth: least depth per feature (:func:`leg_features`; None: none).
 
     Returns:
         The sub-goals; the last one is the last candidate, marked ``final``.
@@ -447,6 +495,7 @@ def select_legs(
                 max_features=max_features,
                 evidence=evidence,
                 max_range_m=max_range_m,
+                min_depth=min_depth,
             )
             if leg.landmark_id.shape[0] >= min_features:
                 chosen = (j, leg)
@@ -463,6 +512,7 @@ def select_legs(
                 max_features=max_features,
                 evidence=evidence,
                 max_range_m=max_range_m,
+                min_depth=min_depth,
             )
             if turn is not None:
                 log.info("route: node %d reached by a straight leg, then a turn in place", i)
@@ -512,7 +562,12 @@ def select_legs(
     return out
 
 
-def _plan_exists(sub: SubGoal, world_T_robot: FloatArray, params: HybridParams) -> bool:
+def _plan_exists(
+    sub: SubGoal,
+    world_T_robot: FloatArray,
+    params: HybridParams,
+    min_depth: MinDepth | None = None,
+) -> bool:
     """Tell whether the controller's planner finds an FOV-feasible plan to ``sub``."""
     start = between(sub.world_T_goal, world_T_robot)
     plan = plan_fov_path(
@@ -524,6 +579,7 @@ def _plan_exists(sub: SubGoal, world_T_robot: FloatArray, params: HybridParams) 
         # the polish never changes whether a plan exists: skip it here
         params=dataclasses.replace(params.planner, polish_piece_m=0.0),
         max_range_m=params.max_range_m,
+        min_depth_m=None if min_depth is None else min_depth(sub.landmark_id),
     )
     return plan is not None
 
@@ -537,6 +593,7 @@ def rescue_subgoals(
     min_features: int,
     step_back_m: tuple[float, ...] = (0.3, 0.6, 1.0, 1.5, 2.0),
     evidence: Evidence | None = None,
+    min_depth: MinDepth | None = None,
 ) -> list[SubGoal] | None:
     """Return sub-goals replacing ``sub`` when no FOV-feasible plan reaches it from the robot.
 
@@ -560,6 +617,7 @@ def rescue_subgoals(
         min_features: least number of features kept.
         step_back_m: step-back distances tried, metres.
         evidence: occlusion test for the kept features (None: none).
+        min_depth: least depth per feature on the legs and plans (None: none).
 
     Returns:
         The replacement sub-goals (the last one is ``sub`` with fewer features, ``final`` as
@@ -585,7 +643,7 @@ def rescue_subgoals(
         )
 
     sel = acquire(sub)
-    if sel.landmark_id.shape[0] >= min_features and _plan_exists(sel, robot, params):
+    if sel.landmark_id.shape[0] >= min_features and _plan_exists(sel, robot, params, min_depth):
         return [sel]
     # goal features in view at the goal (then also at any q behind it on the axis)
     beta_g, _ = feature_bearings(np.zeros(3), sub.features_goal_xy(), params.forward_m)
@@ -611,9 +669,12 @@ def rescue_subgoals(
             max_features=n_max,
             evidence=evidence,
             max_range_m=params.max_range_m,
+            min_depth=min_depth,
         )
         for qa in (straight, acquire(q)):
-            if qa.landmark_id.shape[0] < min_features or not _plan_exists(qa, robot, params):
+            if qa.landmark_id.shape[0] < min_features or not _plan_exists(
+                qa, robot, params, min_depth
+            ):
                 continue
             keep = np.flatnonzero(np.isin(sub.landmark_id, qa.landmark_id))
             return [qa, _with_features(sub, keep)]
@@ -858,6 +919,8 @@ class RouteFollower:
         max_rescues: most successful rescues per route (a failed one is tried once per
             sub-goal); None: two per sub-goal plus two.
         evidence: occlusion test for the features a rescue keeps (None: none).
+        min_depth: least depth per feature that the plans keep (the vertical field of view;
+            None: none).
     """
 
     def __init__(
@@ -869,6 +932,7 @@ class RouteFollower:
         rescue_limit_rad: float | None = None,
         max_rescues: int | None = None,
         evidence: Evidence | None = None,
+        min_depth: MinDepth | None = None,
     ):
         if not subgoals:
             raise ConfigError("a route needs at least one sub-goal")
@@ -877,6 +941,7 @@ class RouteFollower:
         self.min_features = int(min_features)
         self.rescue_limit_rad = rescue_limit_rad
         self.evidence = evidence
+        self.min_depth = min_depth
         self.max_rescues = 2 * len(subgoals) + 2 if max_rescues is None else int(max_rescues)
         self.n_rescues = 0
         self.tight = [False] * len(self.subgoals)
@@ -917,6 +982,7 @@ class RouteFollower:
                 limit_rad=self.rescue_limit_rad,
                 min_features=m,
                 evidence=evidence,
+                min_depth=self.min_depth,
             )
             if new is not None:
                 break
@@ -971,7 +1037,10 @@ class RouteFollower:
         while True:
             g = self.current
             goal_T_robot = between(g.world_T_goal, est)
-            out = self.controller.command(goal_T_robot, g.features_goal_xy(), cov, dt_s=dt_s)
+            md = None if self.min_depth is None else self.min_depth(g.landmark_id)
+            out = self.controller.command(
+                goal_T_robot, g.features_goal_xy(), cov, dt_s=dt_s, min_depth_m=md
+            )
             if not out.done and self._rescue(est):
                 rescued = True
                 continue

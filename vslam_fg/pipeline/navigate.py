@@ -43,9 +43,10 @@ from typing import Any, Literal
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from vslam_fg.control.fov import feature_bearings, fov_half_angle_rad
+from vslam_fg.control.fov import feature_bearings, fov_half_angle_rad, vertical_min_depth
 from vslam_fg.control.hybrid import HybridParams
 from vslam_fg.control.route import (
+    MinDepth,
     RouteFollower,
     RouteParams,
     SubGoal,
@@ -118,8 +119,12 @@ class NavParams:
         view_margin_deg: goal features must lie this far inside the controller's ``Delta``
             at the goal, degrees.
         depth_margin_m: goal features must lie at least this much nearer than the camera's
-            ``max_range_m`` (along the optical axis) at the goal and at both ends of a
-            straight leg, metres.
+            ``max_depth_m`` (as a distance from the camera, which bounds the depth) at the
+            goal, on straight legs and on planned paths, metres.
+        vertical_fov: keep each goal feature deep enough on legs and plans to stay inside
+            the image rows (its least depth from its mapped height,
+            :func:`vslam_fg.control.fov.vertical_min_depth`).
+        vertical_margin_px: image border (top and bottom) for that least depth, pixels.
         rescue: when a sub-goal has no FOV-feasible plan, replace it by a feature subset or
             a step-back pose from which a plan exists
             (:func:`vslam_fg.control.route.rescue_subgoals`) before the nominal fallback.
@@ -151,6 +156,8 @@ class NavParams:
     max_goal_features: int = 12
     view_margin_deg: float = 1.5
     depth_margin_m: float = 1.0
+    vertical_fov: bool = True
+    vertical_margin_px: float = 10.0
     rescue: bool = True
     occlusion_evidence: bool = True
     evidence: EvidenceParams = field(default_factory=EvidenceParams)
@@ -217,7 +224,10 @@ def goal_limit_rad(robot: RobotConfig, params: NavParams) -> float:
 
 
 def goal_max_range_m(robot: RobotConfig, params: NavParams) -> float:
-    """Return the farthest camera depth of a goal feature: the camera's less the margin, m.
+    """Return the farthest distance of a goal feature from the camera, metres.
+
+    The camera's ``max_depth_m`` less ``depth_margin_m``: a feature within that distance is
+    within the depth range whatever the heading (depth <= distance).
 
     Raises:
         ConfigError: when the margin leaves no depth range.
@@ -229,6 +239,22 @@ def goal_max_range_m(robot: RobotConfig, params: NavParams) -> float:
             f"seeing {robot.camera.min_depth_m}-{robot.camera.max_depth_m} m"
         )
     return far
+
+
+def map_min_depth(maps: MapSet, robot: RobotConfig, params: NavParams) -> MinDepth | None:
+    """Return the least depth of every mapped landmark for the vertical field of view.
+
+    From the landmarks' mapped heights and the robot's camera (``vertical_margin_px`` from
+    the top and bottom rows); None when ``params.vertical_fov`` is off.
+    """
+    if not params.vertical_fov:
+        return None
+    ids = maps.features.ids.astype(np.int64)
+    order = np.argsort(ids, kind="stable")
+    depth = vertical_min_depth(
+        robot.camera, robot.mount, maps.features.xyz_m[order, 2], params.vertical_margin_px
+    )
+    return MinDepth(landmark_id=ids[order], depth_m=depth)
 
 
 def goal_image_features(
@@ -666,6 +692,7 @@ def plan_goal(
     *,
     start_ids: ArrayLike | None = None,
     evidence: Evidence | None = None,
+    min_depth: MinDepth | None = None,
 ) -> tuple[list[SubGoal], dict[str, Any]]:
     """Return the sub-goals that lead from the estimated pose to a goal, and plan facts.
 
@@ -683,6 +710,7 @@ def plan_goal(
         params: navigation parameters.
         start_ids: ids of the robot's last image (None: unknown).
         evidence: occlusion test of the legs' features (None: none).
+        min_depth: least depth per feature on the legs (:func:`map_min_depth`; None: none).
 
     When the map joins no route from the nearest keyframe to the goal (or to D), the robot
     servos directly to that node (one planner leg; ``info["no_route"]``).
@@ -722,6 +750,7 @@ def plan_goal(
             evidence=evidence,
             pool=pool,
             max_range_m=far,
+            min_depth=min_depth,
         )
 
     def route(target: int) -> list[SubGoal]:
@@ -870,6 +899,7 @@ def navigate_goals(
         start_true = sim.pose_xyt.copy()
         # a fresh snapshot: reached unmapped goals add keyframes
         evidence = MapEvidence(maps, p.evidence) if p.occlusion_evidence else None
+        min_depth = map_min_depth(maps, robot, p)
         n_usable = int(goal_image_features(maps, robot, goal, p).shape[0])
         if n_usable < p.min_features:
             log.warning(
@@ -882,7 +912,14 @@ def navigate_goals(
             )
         try:
             subs, info = plan_goal(
-                maps, robot, est_xyt, goal, p, start_ids=last_ids, evidence=evidence
+                maps,
+                robot,
+                est_xyt,
+                goal,
+                p,
+                start_ids=last_ids,
+                evidence=evidence,
+                min_depth=min_depth,
             )
         except (NoRouteError, ConfigError) as exc:
             log.warning("goal %d: no plan (%s)", i, exc)
@@ -913,6 +950,7 @@ def navigate_goals(
                 min_features=p.min_features,
                 rescue_limit_rad=delta - math.radians(p.view_margin_deg) if p.rescue else None,
                 evidence=evidence,
+                min_depth=min_depth,
             )
             left = p.max_duration_s - (sim.t_ns - t_goal0) * 1e-9
             pr = dataclasses.replace(p, max_duration_s=max(left, sim.dt_s))
@@ -926,7 +964,14 @@ def navigate_goals(
             log.info("goal %d: %s, re-planning from the estimate (%d)", i, res.status, n_replans)
             try:
                 subs, info2 = plan_goal(
-                    maps, robot, res.final_est_xyt, goal, p, start_ids=ids, evidence=evidence
+                    maps,
+                    robot,
+                    res.final_est_xyt,
+                    goal,
+                    p,
+                    start_ids=ids,
+                    evidence=evidence,
+                    min_depth=min_depth,
                 )
             except (NoRouteError, ConfigError):
                 break
