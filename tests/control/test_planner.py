@@ -211,11 +211,14 @@ def test_plan_keeps_the_least_depths_at_every_vertex() -> None:
     assert plan is not None
     _assert_feasible(plan, FEATS, 0.1, pp)
     pts, h = plan.waypoints_xy, plan.headings_rad
-    # the limit, relaxed where an end of the path is nearer (start 2.0-2.5 m, goal 2.5-3.5 m)
-    ends = np.hypot(
-        *(FEATS[None, :, :] - np.stack([pts[0], pts[-1]])[:, None, :]).transpose(2, 0, 1)
+    # the limit, relaxed where the goal pose (depths 2.4-3.4 m) or the start (least depths
+    # 1.6-2.8 m at a heading within the limit) is shallower: the two nearer features'
+    at_goal = FEATS[:, 0] - 0.1
+    at_start = (np.hypot(FEATS[:, 0] - start[0], FEATS[:, 1] - start[1]) - 0.1) * math.cos(
+        DELTA_RAD - pp.plan_margin_rad
     )
-    lim = np.minimum(need, (ends.min(axis=0) - 0.1) * math.cos(DELTA_RAD - pp.plan_margin_rad))
+    lim = np.minimum(need, np.minimum(at_goal, at_start))
+    assert float(lim.min()) < 2.0 and float(lim.max()) == 2.0
     for k in range(h.size):
         for p in (pts[k], pts[k + 1]):
             beta, rho = feature_bearings(np.array([p[0], p[1], h[k]]), FEATS, 0.1)

@@ -674,8 +674,9 @@ def plan_fov_path(
             the path, metres (the vertical field of view; None: any): checked at both ends of
             every segment, which suffices on the segment (the depth is linear) and during
             the rotations (``rho cos(beta)``, smallest at the largest ``|beta|``, an end). A
-            feature already nearer at the start or the goal (its axle distance less
-            ``forward_m``, times ``cos(limit)``) has that as its limit.
+            feature shallower than its limit at the goal pose, or possibly at the start
+            (``(|f - s| - d) cos(limit)``, the least depth at a heading that keeps it in
+            view), has that as its limit.
 
     Returns:
         The plan, or None if the search found no feasible path (then the start or the goal is
@@ -696,9 +697,12 @@ def plan_fov_path(
         md = np.asarray(min_depth_m, dtype=np.float64).reshape(-1)
         if md.shape[0] != f.shape[0]:
             raise ConfigError(f"min_depth_m has {md.shape[0]} entries for {f.shape[0]} features")
-        ends = np.hypot(*(f[None, :, :] - np.stack([s, g])[:, None, :]).transpose(2, 0, 1))
-        near = (ends.min(axis=0) - abs(forward_m)) * math.cos(limit)
-        md = np.minimum(md, near)
+        # a feature's depth at the goal pose, and the least depth it can have at the start
+        # at any heading that keeps it within the limit: a limit beyond either is relaxed
+        u = np.array([math.cos(g3[2]), math.sin(g3[2])])
+        at_goal = (f - (g + forward_m * u)) @ u
+        at_start = (np.hypot(f[:, 0] - s[0], f[:, 1] - s[1]) - abs(forward_m)) * math.cos(limit)
+        md = np.minimum(md, np.minimum(at_goal, at_start))
     check = _Checker(f, limit, forward_m, params.clearance_m, max_range_m, md)
     found: FloatArray | None = None
     if float(np.hypot(*(g - s))) < 1e-9 or int(check(s[None], g[None])[0]) != 0:
