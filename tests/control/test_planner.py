@@ -51,9 +51,23 @@ def _assert_feasible(plan: FovPlan, feats: np.ndarray, forward_m: float, pp: Pla
     assert float(dist.min()) >= pp.clearance_m - 1e-9
 
 
-def _plan(start: tuple[float, float], forward_m: float, pp: PlannerParams) -> FovPlan | None:
+def _plan(
+    start: tuple[float, float],
+    forward_m: float,
+    pp: PlannerParams,
+    *,
+    max_range_m: float | None = None,
+    min_depth_m: np.ndarray | None = None,
+) -> FovPlan | None:
     return plan_fov_path(
-        start, np.zeros(3), FEATS, delta_rad=DELTA_RAD, forward_m=forward_m, params=pp
+        start,
+        np.zeros(3),
+        FEATS,
+        delta_rad=DELTA_RAD,
+        forward_m=forward_m,
+        params=pp,
+        max_range_m=max_range_m,
+        min_depth_m=min_depth_m,
     )
 
 
@@ -160,15 +174,7 @@ def test_range_limit_holds_at_every_vertex() -> None:
     # the start is up to 5.82 m (axle) from a feature: a tighter limit is relaxed to the
     # ends' distance (+ d), a looser one holds as given
     for far, bound in ((4.0, 5.82 + 0.1), (7.0, 7.0)):
-        ok = plan_fov_path(
-            start,
-            np.zeros(3),
-            FEATS,
-            delta_rad=DELTA_RAD,
-            forward_m=0.1,
-            params=pp,
-            max_range_m=far,
-        )
+        ok = _plan(start, 0.1, pp, max_range_m=far)
         assert ok is not None
         _assert_feasible(ok, FEATS, 0.1, pp)
         pts, h = ok.waypoints_xy, ok.headings_rad
@@ -199,15 +205,7 @@ def test_plan_keeps_the_least_depths_at_every_vertex() -> None:
     pp = PlannerParams()
     start = (1.0, 1.5)
     need = np.array([2.0, 2.0, 2.0])
-    plan = plan_fov_path(
-        start,
-        np.zeros(3),
-        FEATS,
-        delta_rad=DELTA_RAD,
-        forward_m=0.1,
-        params=pp,
-        min_depth_m=need,
-    )
+    plan = _plan(start, 0.1, pp, min_depth_m=need)
     assert plan is not None
     _assert_feasible(plan, FEATS, 0.1, pp)
     pts, h = plan.waypoints_xy, plan.headings_rad
