@@ -118,6 +118,39 @@ def feature_bearings(
     return np.arctan2(fy, fx), np.hypot(fx, fy)
 
 
+def within_view_limits(
+    goal_T_robot_xyt: ArrayLike,
+    features_goal_xy: ArrayLike,
+    forward_m: float,
+    limit_rad: float | None,
+    max_range_m: float | None = None,
+    min_depth_m: ArrayLike | None = None,
+) -> NDArray[np.bool_]:
+    """Tell which features lie within the view limits from a pose.
+
+    Args:
+        goal_T_robot_xyt: (3,) robot pose in the goal frame.
+        features_goal_xy: (N, 2) features in the goal frame, metres.
+        forward_m: camera offset ``d``, metres.
+        limit_rad: bearing limit ``|beta| <=``, radians (None: none).
+        max_range_m: farthest distance from the camera centre, metres (None: none).
+        min_depth_m: (N,) least depth along the optical axis, ``rho cos(beta)``, metres
+            (None: none).
+
+    Returns:
+        (N,) booleans.
+    """
+    beta, rho = feature_bearings(goal_T_robot_xyt, features_goal_xy, forward_m)
+    ok = np.ones(beta.shape[0], dtype=np.bool_)
+    if limit_rad is not None:
+        ok &= np.abs(beta) <= limit_rad
+    if max_range_m is not None:
+        ok &= rho <= max_range_m
+    if min_depth_m is not None:
+        ok &= rho * np.cos(beta) >= np.asarray(min_depth_m, dtype=np.float64)
+    return ok
+
+
 def bearing_rates(
     beta_rad: ArrayLike, rho_m: ArrayLike, v_mps: float, w_radps: float, forward_m: float
 ) -> FloatArray:

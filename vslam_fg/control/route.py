@@ -35,7 +35,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from vslam_fg.control.fov import feature_bearings
+from vslam_fg.control.fov import feature_bearings, within_view_limits
 from vslam_fg.control.hybrid import ControlOutput, HybridController, HybridParams
 from vslam_fg.control.planner import plan_fov_path
 from vslam_fg.control.visibility import Evidence
@@ -176,34 +176,12 @@ def _goal_candidates(
     feats = sub.features_goal_xy()
     anchor_w = np.asarray(anchor_xyt, np.float64).reshape(3)
     anchor = between(sub.world_T_goal, anchor_w)
-    beta_g, rho_g = feature_bearings(np.zeros(3), feats, forward_m)
-    ok = np.abs(beta_g) <= limit_rad
-    if max_range_m is not None:
-        ok &= rho_g <= max_range_m
-    if min_depth is not None:
-        ok &= rho_g * np.cos(beta_g) >= min_depth(sub.landmark_id)
+    beta_g, _ = feature_bearings(np.zeros(3), feats, forward_m)
+    md = None if min_depth is None else min_depth(sub.landmark_id)
+    ok = within_view_limits(np.zeros(3), feats, forward_m, limit_rad, max_range_m, md)
     if anchor_ids is not None:
         ok &= np.isin(sub.landmark_id, np.asarray(anchor_ids, np.int64))
     return feats, anchor_w, anchor, beta_g, ok
-
-
-def _in_view_at(
-    goal_T_robot_xyt: FloatArray,
-    feats: FloatArray,
-    forward_m: float,
-    limit_rad: float,
-    max_range_m: float | None,
-    min_depth_m: FloatArray | None = None,
-) -> NDArray[np.bool_]:
-    """Tell which features lie within ``limit_rad`` (and ``max_range_m`` of the camera, and
-    at least ``min_depth_m`` (N,) deep along the optical axis)."""
-    beta, rho = feature_bearings(goal_T_robot_xyt, feats, forward_m)
-    ok = np.abs(beta) <= limit_rad
-    if max_range_m is not None:
-        ok &= rho <= max_range_m
-    if min_depth_m is not None:
-        ok &= rho * np.cos(beta) >= min_depth_m
-    return np.asarray(ok, dtype=np.bool_)
 
 
 def _most_central(sub: SubGoal, idx: IntArray, beta_g: FloatArray, max_features: int) -> SubGoal:
@@ -275,7 +253,7 @@ def leg_features(
         ok[idx] = evidence(sub.landmark_id[idx], anchor_w[:2], sub.world_T_goal[:2])
     seg_len = float(np.hypot(anchor[0], anchor[1]))
     if seg_len < 1e-3:
-        ok &= _in_view_at(anchor, feats, forward_m, limit_rad, max_range_m, md)
+        ok &= within_view_limits(anchor, feats, forward_m, limit_rad, max_range_m, md)
     else:
         # clearance: distance of each feature from the axle segment anchor -> goal (origin)
         u = -anchor[:2] / seg_len
@@ -288,7 +266,7 @@ def leg_features(
             ends_ok = np.ones_like(ok)
             for xy in (anchor[:2], np.zeros(2)):
                 pose = np.array([xy[0], xy[1], heading])
-                ends_ok &= _in_view_at(pose, feats, forward_m, limit_rad, max_range_m, md)
+                ends_ok &= within_view_limits(pose, feats, forward_m, limit_rad, max_range_m, md)
             good = ok & ends_ok
             if int(good.sum()) > int(best.sum()):
                 best = good
@@ -942,6 +920,7 @@ class RouteFollower:
         self.rescue_limit_rad = rescue_limit_rad
         self.evidence = evidence
         self.min_depth = min_depth
+        self._depth_of: tuple[SubGoal, FloatArray] | None = None  # min depths of a sub-goal
         self.max_rescues = 2 * len(subgoals) + 2 if max_rescues is None else int(max_rescues)
         self.n_rescues = 0
         self.tight = [False] * len(self.subgoals)
@@ -1012,6 +991,14 @@ class RouteFollower:
         """The sub-goal being servoed to."""
         return self.subgoals[self.index]
 
+    def _depths(self, g: SubGoal) -> FloatArray | None:
+        """Return the least depths of ``g``'s features, looked up once per sub-goal."""
+        if self.min_depth is None:
+            return None
+        if self._depth_of is None or self._depth_of[0] is not g:
+            self._depth_of = g, self.min_depth(g.landmark_id)
+        return self._depth_of[1]
+
     def drop_features(self, ids: ArrayLike) -> int:
         """Drop features of the current sub-goal (e.g. found occluded), keeping ``min_features``.
 
@@ -1037,9 +1024,8 @@ class RouteFollower:
         while True:
             g = self.current
             goal_T_robot = between(g.world_T_goal, est)
-            md = None if self.min_depth is None else self.min_depth(g.landmark_id)
             out = self.controller.command(
-                goal_T_robot, g.features_goal_xy(), cov, dt_s=dt_s, min_depth_m=md
+                goal_T_robot, g.features_goal_xy(), cov, dt_s=dt_s, min_depth_m=self._depths(g)
             )
             if not out.done and self._rescue(est):
                 rescued = True

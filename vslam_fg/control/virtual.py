@@ -37,7 +37,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from vslam_fg.control.fov import feature_bearings
+from vslam_fg.control.fov import within_view_limits
 from vslam_fg.control.route import SubGoal
 from vslam_fg.control.visibility import Evidence, EvidenceParams, MapEvidence
 from vslam_fg.errors import ConfigError
@@ -237,18 +237,22 @@ def choose_alpha(
     first = next((r for r in ranked if int(r[2].sum()) >= params.alpha_target), ranked[0])
     best = first[1], first[2]
     if evidence is not None:
-        vouched_sets: list[tuple[int, NDArray[np.bool_]]] = []
+        # the nearest keyframe leaving alpha_target vouched features, else the nearest
+        # leaving min_features (the evidence is tested only until the first is found)
+        enough: tuple[int, NDArray[np.bool_]] | None = None
         for _, key_k, shared_k, pose_k in ranked:
             idx = np.flatnonzero(shared_k)
             ok = evidence(view.landmark_id[idx], pose_k[:2], goal[:2])
             vouched = np.zeros_like(shared_k)
             vouched[idx[ok]] = True
-            vouched_sets.append((key_k, vouched))
-        for need in (params.alpha_target, params.min_features):
-            hit = next((kv for kv in vouched_sets if int(kv[1].sum()) >= need), None)
-            if hit is not None:
-                best = hit
+            n_vouched = int(ok.sum())
+            if n_vouched >= params.alpha_target:
+                enough = key_k, vouched
                 break
+            if enough is None and n_vouched >= params.min_features:
+                enough = key_k, vouched
+        if enough is not None:
+            best = enough
     key, shared = best
 
     def part(mask: NDArray[np.bool_]) -> VirtualView:
@@ -280,16 +284,8 @@ def usable_mask(
     Returns:
         (N,) booleans.
     """
-    ok = np.ones(view.landmark_id.shape[0], dtype=np.bool_)
-    if limit_rad is None and max_range_m is None:
-        return ok
     rel = transform_points(inverse(view.world_T_goal), view.xyz_m[:, :2])
-    beta, rho = feature_bearings(np.zeros(3), rel, mount.forward_m)
-    if limit_rad is not None:
-        ok &= np.abs(beta) <= limit_rad
-    if max_range_m is not None:
-        ok &= rho <= max_range_m
-    return ok
+    return within_view_limits(np.zeros(3), rel, mount.forward_m, limit_rad, max_range_m)
 
 
 def view_subgoal(view: VirtualView, *, final: bool, spare: VirtualView | None = None) -> SubGoal:

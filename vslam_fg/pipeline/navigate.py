@@ -43,7 +43,12 @@ from typing import Any, Literal
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from vslam_fg.control.fov import feature_bearings, fov_half_angle_rad, vertical_min_depth
+from vslam_fg.control.fov import (
+    feature_bearings,
+    fov_half_angle_rad,
+    vertical_min_depth,
+    within_view_limits,
+)
 from vslam_fg.control.hybrid import HybridParams
 from vslam_fg.control.route import (
     MinDepth,
@@ -285,9 +290,10 @@ def goal_image_features(
     far = goal_max_range_m(robot, params)
     if goal.key is not None:
         sub = keyframe_subgoal(maps, goal.key, final=True)
-        ids, xy = sub.landmark_id, sub.features_goal_xy()
-        beta, rho = feature_bearings(np.zeros(3), xy, robot.mount.forward_m)
-        return ids[(np.abs(beta) <= lim) & (rho <= far)]
+        ok = within_view_limits(
+            np.zeros(3), sub.features_goal_xy(), robot.mount.forward_m, lim, far
+        )
+        return sub.landmark_id[ok]
     view = virtual_view(maps, robot.camera, robot.mount, goal.world_T_goal, params.virtual)
     return view.landmark_id[usable_mask(view, robot.mount, lim, far)]
 
@@ -493,6 +499,13 @@ def _true_xyz(sim: SimRobot, ids: IntArray) -> FloatArray:
     return out
 
 
+def _leg_image(follower: RouteFollower, sim: SimRobot) -> tuple[IntArray, FloatArray]:
+    """Return the current goal image's ids as its leg begins (servoed and spare; drops do
+    not shrink it) and their true positions, (K,) and (K, 3)."""
+    ids = np.union1d(follower.current.landmark_id, follower.current.spare_id)
+    return ids, _true_xyz(sim, ids)
+
+
 def _min_count(current: int, n: int) -> int:
     """Return the running minimum of a count that starts at -1 (never counted)."""
     return n if current < 0 else min(current, n)
@@ -570,9 +583,7 @@ def drive_route(
     est = estimator.pose()
     legs: list[dict[str, Any]] = []
     leg = _open_leg(follower, sim.t_ns)
-    # the goal image's features as the leg began (servoed and spare; drops do not shrink it)
-    image_ids = np.union1d(follower.current.landmark_id, follower.current.spare_id)
-    image_xyz = _true_xyz(sim, image_ids)
+    image_ids, image_xyz = _leg_image(follower, sim)
     for _ in range(max_steps):
         est = estimator.pose()
         cmd = follower.command(est.mean_xyt, est.cov, dt_s=dt)
@@ -581,8 +592,7 @@ def drive_route(
                 leg["no_plan"] = True
             legs.append(_close_leg(leg, "rescued" if cmd.rescued else "reached", sim.t_ns))
             leg = _open_leg(follower, sim.t_ns)
-            image_ids = np.union1d(follower.current.landmark_id, follower.current.spare_id)
-            image_xyz = _true_xyz(sim, image_ids)
+            image_ids, image_xyz = _leg_image(follower, sim)
         cst = follower.controller.state
         if cst.planned and cst.plan is None:
             leg["no_plan"] = True
@@ -948,7 +958,7 @@ def navigate_goals(
                 subs,
                 rp,
                 min_features=p.min_features,
-                rescue_limit_rad=delta - math.radians(p.view_margin_deg) if p.rescue else None,
+                rescue_limit_rad=goal_limit_rad(robot, p) if p.rescue else None,
                 evidence=evidence,
                 min_depth=min_depth,
             )
