@@ -80,6 +80,35 @@ def test_team_replay_known_starts_with_sightings(
     assert (out / "team_map.png").stat().st_size > 10_000
 
 
+def test_replay_merge_is_the_team_replay(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """``replay DIR --robots ... --merge --sightings`` gives the team replay's numbers."""
+    folder = _mrclam()
+    common = ["--robots", "robot1,robot2", "--max-seconds", "30", "--sightings", "--no-plots"]
+    team = _run(["team", "replay", str(folder), *common, "--out", str(tmp_path / "t")], capsys)
+    merged = _run(["replay", str(folder), *common, "--merge", "--out", str(tmp_path / "r")], capsys)
+    assert merged["team"] == team["team"] and merged["per_robot"] == team["per_robot"]
+    assert merged["sightings"]["in_graph"] == team["sightings"]["in_graph"] > 0
+
+
+def test_team_word_after_team_is_a_scenario() -> None:
+    """``team [SCENARIO] ...`` reads as ``team simulate [SCENARIO] ...``; commands stay."""
+    from vslam_fg.cli.main import build_parser, team_shorthand
+
+    parser = build_parser()
+    for argv, scenario in (
+        (["team", "office_team", "--robots", "2"], "office_team"),
+        (["-v", "team", "--robots", "2"], "office_team"),
+    ):
+        args = parser.parse_args(team_shorthand(argv))
+        assert args.team_command == "simulate" and args.scenario == scenario
+        assert args.robots == 2
+    for argv in (["team", "replay", "x"], ["team", "share", "m", "--peers", "1", "--out", "o"]):
+        assert team_shorthand(argv) == argv
+    assert team_shorthand(["team"]) == ["team"]
+
+
 def test_team_replay_unknown_starts_places_robot2_at_its_vicon_start(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:

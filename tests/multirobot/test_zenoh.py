@@ -133,3 +133,64 @@ def test_garbled_and_oversized_messages_over_zenoh_are_refused(
         refused = [r for r in caplog.records if r.getMessage().startswith("refused: ")]
         assert len(refused) == len(bad) and xa.stats()[1].refused == len(bad)
         assert any("exceed the message limit" in r.getMessage() for r in refused)
+
+
+def _host_address() -> str | None:
+    """Return this machine's address on a non-loopback interface, or None."""
+    try:
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+            s.connect(("192.0.2.1", 9))  # no packet is sent: this only picks the route
+            addr = str(s.getsockname()[0])
+    except OSError:
+        return None
+    return None if addr.startswith("127.") else addr
+
+
+def test_team_share_commands_merge_the_same_map_as_map_merge(tmp_path: Path) -> None:
+    """Two ``vslam-fg team share`` processes, joined by --listen/--connect endpoints, each
+    write the merged map that ``map merge`` gives from the same two files, byte for byte.
+
+    Robot 0 listens on this machine's non-loopback address when it has one (the endpoint a
+    peer on another machine would use), else on loopback.
+    """
+    import subprocess
+    import sys
+
+    from vslam_fg.maps.storage import load_maps
+    from vslam_fg.multirobot.merge import merge_files
+
+    a, b = _maps()
+    save_maps(tmp_path / "a.vsfgmap", a)
+    save_maps(tmp_path / "b.vsfgmap", b)
+    host = _host_address() or "127.0.0.1"
+    with socket.socket() as s:
+        s.bind((host, 0))
+        port = int(s.getsockname()[1])
+    ep = f"tcp/{host}:{port}"
+    cmd = [sys.executable, "-m", "vslam_fg.cli.main", "team", "share"]
+    procs = [
+        subprocess.Popen(
+            [*cmd, str(tmp_path / m), "--peers", peer, *where, "--out", str(tmp_path / out)],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        for m, peer, where, out in (
+            ("a.vsfgmap", "1", ["--listen", ep], "a_merged.vsfgmap"),
+            ("b.vsfgmap", "0", ["--connect", ep], "b_merged.vsfgmap"),
+        )
+    ]
+    docs = []
+    for p in procs:
+        stdout, stderr = p.communicate(timeout=120)
+        assert p.returncode == 0, stderr
+        docs.append(json.loads(stdout))
+    merge_files([tmp_path / "a.vsfgmap", tmp_path / "b.vsfgmap"], tmp_path / "ref.vsfgmap")
+    ref = map_digest(load_maps(tmp_path / "ref.vsfgmap"))
+    for doc, name in zip(docs, ("a_merged.vsfgmap", "b_merged.vsfgmap"), strict=True):
+        assert doc["synced"] and doc["merged_digest"] == ref
+        assert map_digest(load_maps(tmp_path / name)) == ref
+    # each robot sent at least its 120 landmarks (>= 86 B each) and counted it
+    assert docs[0]["links"]["1"]["bytes_sent"] > 120 * 86
+    assert docs[1]["links"]["0"]["bytes_sent"] > 120 * 86
+    assert docs[0]["listen"] == [ep] and docs[1]["connect"] == [ep]

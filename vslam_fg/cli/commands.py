@@ -97,17 +97,29 @@ def replay(args: argparse.Namespace) -> int:
     """``vslam-fg replay DATASET --estimator isam2,ekf,lms,batch --out DIR``."""
     import dataclasses
 
+    from vslam_fg.errors import ConfigError
     from vslam_fg.io.mrclam import detect_format
     from vslam_fg.jobs.replay import replay_job
     from vslam_fg.pipeline.setup import load_replay_config, parse_estimators
 
+    if args.merge:
+        return _replay_merged(args)
+    for flag, used in (
+        ("--sightings", args.sightings),
+        ("--unknown-starts", args.unknown_starts),
+        ("--wrong-sightings", args.wrong_sightings > 0),
+    ):
+        if used:
+            raise ConfigError(f"{flag} needs --merge (the team graph)")
     estimators = parse_estimators(args.estimator)
     fmt = detect_format(args.dataset) if args.format == "auto" else args.format
     default_config = fmt if fmt in ("mrclam", "kitti") else "default"
     config = load_replay_config(args.config or default_config)
     if args.known_landmarks:
         config = dataclasses.replace(config, known_landmarks=True)
-    robots = [r.strip() for r in args.robots.split(",")] if args.robots else None
+    robots = (
+        [r.strip() for r in args.robots.split(",")] if args.robots not in (None, "all") else None
+    )
 
     doc = replay_job(
         args.dataset,
@@ -139,6 +151,34 @@ def replay(args: argparse.Namespace) -> int:
         out_doc["kitti"] = doc["kitti"]
     _emit(out_doc)
     return 0
+
+
+def _replay_merged(args: argparse.Namespace) -> int:
+    """``vslam-fg replay DATASET --robots all --merge [--sightings]``: the team replay."""
+    from vslam_fg.errors import ConfigError
+
+    if args.estimator not in ("isam2", "isam2,ekf"):
+        raise ConfigError("--merge runs the team iSAM2 graph; --estimator applies without it")
+    for flag, used in (
+        ("--known-landmarks", args.known_landmarks),
+        ("--map", args.map is not None),
+        ("--map-out", args.map_out is not None),
+        ("--rerun", args.rerun is not None),
+        ("--format kitti", args.format == "kitti"),
+        ("--frontend images", args.frontend == "images"),
+    ):
+        if used:
+            raise ConfigError(f"{flag} does not apply to --merge (the team replay)")
+    team_args = argparse.Namespace(
+        **{
+            **vars(args),
+            "robots": None if args.robots in (None, "all") else args.robots,
+            "score_rate": 1.0 if args.score_rate is None else args.score_rate,
+            "calibrate": False,
+            "no_baseline": False,
+        }
+    )
+    return team_replay(team_args)
 
 
 def bench(args: argparse.Namespace) -> int:
@@ -348,6 +388,66 @@ def team_simulate(args: argparse.Namespace) -> int:
     if "targets" in doc:
         summary["targets"] = {k: v for k, v in doc["targets"].items() if k != "records"}
     _emit(summary)
+    return 0
+
+
+def team_share(args: argparse.Namespace) -> int:
+    """``vslam-fg team share MAP --peers 1,2 --listen EP --connect EP --out MERGED``."""
+    import numpy as np
+
+    from vslam_fg.errors import ConfigError
+    from vslam_fg.jobs.replay import check_map_out
+    from vslam_fg.maps import load_maps
+    from vslam_fg.maps import map_info as info
+    from vslam_fg.maps.storage import save_maps
+    from vslam_fg.multirobot.exchange import SERIAL_115200_BPS, ExchangeParams
+    from vslam_fg.multirobot.node import NodeParams, link_counts, map_digest, share_and_merge
+    from vslam_fg.multirobot.transport import ZenohParams
+
+    try:
+        peers = tuple(int(p) for p in args.peers.split(","))
+    except ValueError:
+        raise ConfigError(f"--peers {args.peers!r}: give robot ids as integers, e.g. 1,2") from None
+    if not args.listen and not args.connect:
+        raise ConfigError("give --listen or --connect (a Zenoh endpoint such as tcp/0.0.0.0:7447)")
+    out = Path(args.out)
+    check_map_out(out, force=bool(args.force), inputs=(Path(args.map),))
+    maps = load_maps(Path(args.map))
+    if maps.origin in peers:
+        raise ConfigError(f"--peers {args.peers}: lists this robot's own id {maps.origin}")
+    budget = SERIAL_115200_BPS if args.budget_bps is None else float(args.budget_bps)
+    params = NodeParams(
+        peers=peers,
+        zenoh=ZenohParams(listen=tuple(args.listen), connect=tuple(args.connect)),
+        exchange=ExchangeParams(budget_bps=budget),
+        max_s=float(args.max_seconds),
+    )
+    res, merged = share_and_merge(
+        maps,
+        params,
+        unknown_starts=bool(args.unknown_starts),
+        rng=np.random.default_rng(int(args.seed)),
+    )
+    save_maps(out, merged.maps)
+    _emit(
+        {
+            "robot": maps.origin,
+            "peers": list(peers),
+            "listen": list(args.listen),
+            "connect": list(args.connect),
+            "synced": res.synced,
+            "waited_for_peers_s": round(res.waited_s, 3),
+            "elapsed_s": round(res.elapsed_s, 3),
+            "budget_bps": budget,
+            "links": link_counts(res),
+            "out": str(out),
+            "merged_digest": map_digest(merged.maps),
+            "fused_landmarks": merged.fused,
+            "rejected_associations": len(merged.rejected),
+            "cross_robot_arcs": merged.cross_arcs,
+            "info": info(merged.maps),
+        }
+    )
     return 0
 
 

@@ -224,6 +224,28 @@ def build_parser() -> argparse.ArgumentParser:
         "--rerun", default=None, metavar="FILE.rrd", help="write a Rerun log (rerun extra)"
     )
     p.add_argument("--no-plots", action="store_true", help="skip the figures")
+    p.add_argument(
+        "--merge",
+        action="store_true",
+        help="every robot (or --robots) jointly in one team iSAM2 graph, as 'team replay'",
+    )
+    p.add_argument(
+        "--sightings",
+        action="store_true",
+        help="with --merge: the robot-to-robot sightings as robust range-bearing factors",
+    )
+    p.add_argument(
+        "--unknown-starts",
+        action="store_true",
+        help="with --merge: robots placed from shared landmarks and sightings",
+    )
+    p.add_argument(
+        "--wrong-sightings",
+        type=probability,
+        default=0.0,
+        metavar="FRACTION",
+        help="with --merge: replace this share of the sightings by misread ids",
+    )
     _add_common(p, out_default="replay_out")
     p.set_defaults(func=_lazy("replay"))
 
@@ -453,6 +475,61 @@ def build_parser() -> argparse.ArgumentParser:
     _add_common(tp, out_default="team_out")
     tp.set_defaults(func=_lazy("team_simulate"))
 
+    tp = tsub.add_parser(
+        "share",
+        help="one robot of a team: share its saved map over Zenoh, then merge the team's",
+        description=(
+            "Run one robot of a team as its own process: share the robot's saved map with "
+            "its peers over Eclipse Zenoh (peer to peer, under a byte budget, every byte "
+            "counted), wait until every peer has acknowledged it, and merge the robot's map "
+            "with the peers' into --out. Each robot runs the same command on its own machine "
+            "(or all on one), joined by --listen and --connect endpoints such as "
+            "tcp/0.0.0.0:7447 and tcp/robot2.local:7447. Prints a JSON summary."
+        ),
+    )
+    tp.add_argument("map", help="this robot's map file (its robot id is the map's origin)")
+    tp.add_argument("--peers", required=True, help="comma list of the peers' robot ids, e.g. 1,2")
+    tp.add_argument(
+        "--listen",
+        action="append",
+        default=[],
+        metavar="ENDPOINT",
+        help="Zenoh endpoint to listen on, e.g. tcp/0.0.0.0:7447 (repeatable)",
+    )
+    tp.add_argument(
+        "--connect",
+        action="append",
+        default=[],
+        metavar="ENDPOINT",
+        help="Zenoh endpoint of a peer or a zenohd router, e.g. tcp/robot2.local:7447 (repeatable)",
+    )
+    tp.add_argument(
+        "--budget-bps",
+        type=positive,
+        default=None,
+        metavar="BYTES_PER_S",
+        help="bytes per second each link may carry (default: 115200 baud 8N1, 11520)",
+    )
+    tp.add_argument(
+        "--max-seconds",
+        type=positive,
+        default=120.0,
+        help="give up when not synced after S s (default: 120)",
+    )
+    tp.add_argument(
+        "--unknown-starts",
+        action="store_true",
+        help="align the maps from shared landmarks (the lowest robot id's frame is the world)",
+    )
+    tp.add_argument("--out", required=True, help="the merged map file to write")
+    tp.add_argument("--seed", type=nonneg_int, default=0, help="seed of the alignment's draws")
+    tp.add_argument(
+        "--force",
+        action="store_true",
+        help="replace an existing map file at --out (never other files)",
+    )
+    tp.set_defaults(func=_lazy("team_share"))
+
     p = sub.add_parser("map", help="inspect saved maps", description="Inspect a saved map file.")
     msub = p.add_subparsers(dest="map_command", metavar="MAP_COMMAND", parser_class=Parser)
     p.set_defaults(func=None, usage_of=p)
@@ -513,11 +590,33 @@ def _where(exc: OSError) -> str:
     return f"{path}: {what}"
 
 
+#: the sub-commands of ``vslam-fg team`` (any other word after ``team`` is a scenario)
+TEAM_COMMANDS = ("replay", "simulate", "share")
+
+
+def team_shorthand(argv: Sequence[str]) -> list[str]:
+    """Read ``vslam-fg team [SCENARIO] [options]`` as ``vslam-fg team simulate ...``.
+
+    The word after ``team`` that is not one of :data:`TEAM_COMMANDS` (nor ``-h``/``--help``)
+    starts a simulated team: ``vslam-fg team office_team --robots 3`` and ``vslam-fg team
+    --robots 3`` run ``team simulate``. ``vslam-fg team`` alone still asks for a command.
+    """
+    args = list(argv)
+    i = 0
+    while i < len(args) and args[i].startswith("-"):  # the global options: -v, --debug
+        i += 1
+    if i + 1 < len(args) and args[i] == "team":
+        nxt = args[i + 1]
+        if nxt not in (*TEAM_COMMANDS, "-h", "--help"):
+            args.insert(i + 1, "simulate")
+    return args
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the command line; return the process exit code (module docstring)."""
     parser = build_parser()
     try:
-        args = parser.parse_args(argv)
+        args = parser.parse_args(team_shorthand(sys.argv[1:] if argv is None else argv))
     except UsageError as exc:
         print(str(exc), file=sys.stderr)
         return EXIT_ERROR

@@ -675,6 +675,39 @@ def merge_files(
     if len({m.origin for m in loaded}) != len(loaded):
         log.info("robot ids repeat across the inputs: relabelling them 0..%d", len(loaded) - 1)
         loaded = [relabel_maps(m, i) for i, m in enumerate(loaded)]
+    res = merge_team(
+        loaded,
+        [str(p) for p in inputs],
+        unknown_starts=unknown_starts,
+        rng=rng,
+        params=params,
+    )
+    save_maps(out, res.maps, max_bytes=max_bytes)
+    return res
+
+
+def merge_team(
+    loaded: Sequence[MapSet],
+    names: Sequence[str],
+    *,
+    unknown_starts: bool = False,
+    rng: np.random.Generator | None = None,
+    params: MergeParams | None = None,
+) -> MergeResult:
+    """Merge robots' maps (distinct robot ids) in the world frame, or aligned from landmarks.
+
+    Args:
+        loaded: the maps, one per robot.
+        names: what to call each map in an error (a file name, a robot).
+        unknown_starts: align the maps from their shared landmarks (the lowest robot id's
+            frame is the world) instead of taking every map to be in the world frame.
+        rng: the alignment's random draws (default: seeded with 0).
+        params: the merge parameters.
+
+    Raises:
+        DegenerateError: with unknown starts, a map shares too few landmarks to be placed.
+        ConfigError: the maps cannot be merged.
+    """
     frames: list[ArrayLike | None] = [None if unknown_starts else np.zeros(3)] * len(loaded)
     if unknown_starts:
         first = min(range(len(loaded)), key=lambda i: loaded[i].origin)
@@ -686,10 +719,9 @@ def merge_files(
         rng=rng if rng is not None else np.random.default_rng(0),
     )
     if res.unaligned:
-        names = ", ".join(
-            f"{inputs[[m.origin for m in loaded].index(r)]} ({res.alignments[r].reason})"
+        which = ", ".join(
+            f"{names[[m.origin for m in loaded].index(r)]} ({res.alignments[r].reason})"
             for r in res.unaligned
         )
-        raise DegenerateError(f"cannot place {names}")
-    save_maps(out, res.maps, max_bytes=max_bytes)
+        raise DegenerateError(f"cannot place {which}")
     return res

@@ -21,11 +21,12 @@ from typing import Any
 
 import numpy as np
 
-from vslam_fg.errors import ConfigError
+from vslam_fg.errors import ConfigError, DeviceError
 from vslam_fg.files import write_json
 from vslam_fg.maps.mapset import MapSet
 from vslam_fg.maps.storage import encode_maps, load_maps
 from vslam_fg.multirobot.exchange import ExchangeParams, LinkStats, MapExchange
+from vslam_fg.multirobot.merge import MergeResult, merge_team
 from vslam_fg.multirobot.transport import LossyTransport, Transport, ZenohParams, ZenohSession
 
 log = logging.getLogger(__name__)
@@ -165,6 +166,53 @@ def run_node(
     )
 
 
+def share_and_merge(
+    maps: MapSet,
+    params: NodeParams,
+    *,
+    unknown_starts: bool = False,
+    rng: np.random.Generator | None = None,
+) -> tuple[NodeResult, MergeResult]:
+    """Share ``maps`` with the peers (:func:`run_node`), then merge it with their replicas.
+
+    This is one robot of ``vslam-fg team share``: each robot of a team runs it, on its own
+    machine or all on one, with the Zenoh endpoints that join them. Every robot that synced
+    holds the same maps, so every robot's merge is the same map (the merge does not depend
+    on the order of its inputs).
+
+    Raises:
+        DeviceError: the peers did not all acknowledge the map within ``params.max_s`` (the
+            merge would miss their maps).
+    """
+    res = run_node(maps, params)
+    if not res.synced:
+        missing = [p for p in res.exchange.peers if not res.exchange.synced(p)]
+        raise DeviceError(
+            f"robot {maps.origin}: not synced with peer(s) {missing or list(params.peers)} "
+            f"within {params.max_s:g} s (listen {list(params.zenoh.listen)}, connect "
+            f"{list(params.zenoh.connect)})"
+        )
+    team = [maps, *(res.exchange.replica(p) for p in sorted(res.exchange.peers))]
+    names = [f"robot {m.origin}" for m in team]
+    merged = merge_team(team, names, unknown_starts=unknown_starts, rng=rng)
+    return res, merged
+
+
+def link_counts(res: NodeResult) -> dict[str, dict[str, int]]:
+    """Per peer (as a string): the bytes and messages sent and received, resends, refusals."""
+    return {
+        str(p): {
+            "bytes_sent": s.bytes_sent,
+            "bytes_received": s.bytes_received,
+            "messages_sent": s.messages_sent,
+            "messages_received": s.messages_received,
+            "resent": s.resent,
+            "refused": s.refused,
+        }
+        for p, s in res.stats.items()
+    }
+
+
 def map_digest(maps: MapSet) -> str:
     """Return the SHA-256 of the map's canonical encoding (hex)."""
     return hashlib.sha256(encode_maps(maps)).hexdigest()
@@ -204,17 +252,7 @@ def node_main(args: dict[str, Any]) -> None:
                 }
                 for p in res.exchange.peers
             },
-            "links": {
-                str(p): {
-                    "bytes_sent": s.bytes_sent,
-                    "bytes_received": s.bytes_received,
-                    "messages_sent": s.messages_sent,
-                    "messages_received": s.messages_received,
-                    "resent": s.resent,
-                    "refused": s.refused,
-                }
-                for p, s in res.stats.items()
-            },
+            "links": link_counts(res),
         },
     )
 
