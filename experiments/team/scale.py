@@ -117,6 +117,7 @@ def main(argv: list[str] | None = None) -> int:
                     {
                         "bytes_per_robot_per_s": 0.0,
                         "bytes_sent_per_robot": 0.0,
+                        "bytes_per_own_landmark": 0.0,
                         "merged_equal": True,
                         "node_merge_cpu_s": merge["merge_cpu_s"],
                         "exchange_s": 0.0,
@@ -138,6 +139,12 @@ def main(argv: list[str] | None = None) -> int:
                     {
                         "bytes_per_robot_per_s": float(np.mean(sent) / args.grow_s),
                         "bytes_sent_per_robot": float(np.mean(sent)),
+                        # inner robots of the corridor map more landmarks than the two at
+                        # its ends: the bytes per landmark of the robot's own map
+                        "bytes_per_own_landmark": float(
+                            np.mean([s["bytes_sent"] / s["own_landmarks"] for s in summ])
+                        ),
+                        "resent_per_robot": float(np.mean([s["resent"] or 0 for s in summ])),
                         "bytes_received_per_robot": float(
                             np.mean([s["bytes_received"] for s in summ])
                         ),
@@ -161,13 +168,16 @@ def main(argv: list[str] | None = None) -> int:
             }
             write_json(args.results / "scale.json", doc)
     head = (
-        "| wiring | robots | bytes sent per robot per s | bytes received per robot | "
+        "| wiring | robots | bytes sent per robot per s | bytes sent per own landmark | "
+        "messages resent per robot | "
+        "bytes received per robot | "
         "merged maps equal | merge CPU s (in process) | merge CPU s (node median) | "
         "landmarks | keyframes | arcs | cross arcs |\n"
-        "|---|---|---|---|---|---|---|---|---|---|---|\n"
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|\n"
     )
     body = "".join(
         f"| {r['wiring']} | {r['robots']} | {r['bytes_per_robot_per_s']:.0f} | "
+        f"{r.get('bytes_per_own_landmark', 0.0):.0f} | {r.get('resent_per_robot', 0.0):.1f} | "
         f"{r.get('bytes_received_per_robot', 0.0):.0f} | {r['merged_equal']} | "
         f"{r['merge_cpu_s']:.3f} | {r['node_merge_cpu_s']:.3f} | {r['landmarks']:.0f} | "
         f"{r['keyframes']:.0f} | {r['arcs']:.0f} | {r['cross_arcs']:.0f} |\n"
@@ -194,6 +204,7 @@ def main(argv: list[str] | None = None) -> int:
         [r["robots"] for r in bus],
         [r["bytes_per_robot_per_s"] for r in bus],
         [r["merge_cpu_s"] for r in bus],
+        bytes_per_own_landmark=[r["bytes_per_own_landmark"] for r in bus],
         title="Zenoh on loopback, one bus per robot, 115200-baud budget",
     )
     return 0

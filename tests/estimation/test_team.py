@@ -174,13 +174,21 @@ def test_wrong_sightings_are_rejected_by_the_robust_loss(team3, with_sightings) 
     e_bad = np.mean([_ate(r.smoothed, g) for r, g in zip(res.records, truths, strict=True)])
     assert e_bad <= 1.10 * e_good
     recs = {(s.t_ns, s.observer, s.target): s for s in res.sightings}
-    flagged = np.array([recs[(s.t_ns, s.observer, s.target)].rejected for s in bad_s])
-    # most wrong sightings stand out; the others happen to fit the geometry (harmless)
-    clean = np.mean([s.rejected for s in with_sightings.sightings])
+    flagged = np.array(
+        [
+            recs[(s.t_ns, s.observer, s.target)].rejected
+            or recs[(s.t_ns, s.observer, s.target)].gated
+            for s in bad_s
+        ]
+    )
+    # most wrong sightings stand out (gated out on arrival, or rejected by the loss); the
+    # others happen to fit the geometry (harmless)
+    clean = np.mean([s.rejected or s.gated for s in with_sightings.sightings])
     assert flagged[bad].mean() >= 0.7
     assert flagged[~bad].mean() <= clean + 0.15
-    # a Gaussian loss lets them in
-    gauss = TeamParams(isam2=PARAMS, sightings=replace(TeamParams().sightings, loss="none"))
+    # a Gaussian loss with no gate lets them in
+    no_gate = replace(TeamParams().sightings, loss="none", gate_chi2=math.inf)
+    gauss = TeamParams(isam2=PARAMS, sightings=no_gate)
     res_g = run_team(inputs, bad_s, params=gauss)
     e_gauss = np.mean([_ate(r.smoothed, g) for r, g in zip(res_g.records, truths, strict=True)])
     assert e_gauss > 1.5 * e_bad
@@ -276,3 +284,30 @@ def test_sensor_offsets_are_found_in_the_team(team3) -> None:  # type: ignore[no
     assert e_cal < e_plain
     assert cal.calibrations["r2"][1] == pytest.approx(0.08, abs=0.03)
     assert cal.calibrations["r2"][0] == pytest.approx(math.radians(1.0), abs=math.radians(0.4))
+
+
+def test_sighting_gate_known_answers() -> None:
+    """The gate's Mahalanobis distance: with exact poses it is the whitened residual; an
+    uncertainty of the seen robot along the line of sight adds to the range variance only."""
+    import gtsam
+
+    from vslam_fg.estimation.team_geometry import sighting_gate_d2
+
+    a = gtsam.Pose2(1.0, 2.0, 0.3)
+    # robot c 4 m ahead of a, along a's heading, itself turned 90 deg
+    c = gtsam.Pose2(1.0 + 4 * math.cos(0.3), 2.0 + 4 * math.sin(0.3), 0.3 + math.pi / 2)
+    sb, sr = 0.02, 0.15
+    r_cov = np.diag([sb**2, sr**2])
+    zero = np.zeros((3, 3))
+    d2 = sighting_gate_d2(a, c, zero, zero, 0.01, 4.3, r_cov)
+    assert d2 == pytest.approx((0.01 / sb) ** 2 + (0.3 / sr) ** 2, rel=1e-6)
+    # c's body y axis points back along the line of sight (it is turned 90 deg): a variance
+    # v along it is a range variance v
+    v = 0.04
+    cov_c = np.diag([0.0, v, 0.0])
+    d2 = sighting_gate_d2(a, c, zero, cov_c, 0.0, 4.3, r_cov)
+    assert d2 == pytest.approx(0.3**2 / (sr**2 + v), rel=1e-5)
+    # a's heading uncertainty is a bearing variance
+    cov_a = np.diag([0.0, 0.0, 0.01**2])
+    d2 = sighting_gate_d2(a, c, cov_a, zero, 0.05, 4.0, r_cov)
+    assert d2 == pytest.approx(0.05**2 / (sb**2 + 0.01**2), rel=1e-5)

@@ -186,10 +186,11 @@ def test_unknown_version_and_kind_are_refused() -> None:
         body = bytes(b[:-4])
         return body + struct.pack("<I", zlib.crc32(body))
 
-    v2 = bytearray(data)
-    v2[4] = 2
-    with pytest.raises(FormatError, match="unsupported message version 2"):
-        decode_message(resigned(v2), appearance_bytes=A, max_bytes=LIMIT)
+    for version in (1, 3):  # version 1 had no BUS_ACK; 3 is from the future
+        other = bytearray(data)
+        other[4] = version
+        with pytest.raises(FormatError, match=f"unsupported message version {version}"):
+            decode_message(resigned(other), appearance_bytes=A, max_bytes=LIMIT)
     k9 = bytearray(data)
     k9[5] = 9
     with pytest.raises(FormatError, match="unknown message kind 9"):

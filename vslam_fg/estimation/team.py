@@ -86,6 +86,8 @@ from vslam_fg.estimation.team_geometry import (
     range_bearing_bias_error,
     range_bearing_bias_factor,
     sighting_end_point,
+    sighting_gate_d2,
+    sighting_residual,
 )
 from vslam_fg.estimation.team_types import (
     Aligner,
@@ -101,7 +103,7 @@ from vslam_fg.estimation.team_types import (
     TeamParams,
     sighting_counts,
 )
-from vslam_fg.geometry.se2 import compose, wrap_angle
+from vslam_fg.geometry.se2 import compose
 from vslam_fg.models.preintegration import Sym3, Xyt, sym3_from_matrix
 
 log = logging.getLogger(__name__)
@@ -168,6 +170,8 @@ class TeamEstimator:
         self._core_values = gtsam.Values()
         self._kf_cache: dict[int, tuple[int, Xyt, Sym3]] = {}
         self._sighting_noise = self.params.sightings.noise()
+        sp = self.params.sightings
+        self._sighting_cov = np.diag([sp.bearing_std_rad**2, sp.range_std_m**2])
         self.rebuilds = 0
         self.step_times_s: list[float] = []
         self.frames: dict[int, FloatArray] = {}
@@ -309,7 +313,8 @@ class TeamEstimator:
             else:
                 self.builders[robot].keyframe_at(int(t_ns), self._view, force=True)
         if self.params.use_sightings and observer in self.builders and target in self.builders:
-            self._add_sighting_factor(s)
+            self._flush()  # both keyframes at t_ns get an estimate and a marginal to gate on
+            self._add_gated(s)
         self._flush()
         for robot in (observer, target):
             if robot in self._pending:
@@ -324,6 +329,29 @@ class TeamEstimator:
             )
         else:  # pragma: no cover - guarded by the type
             raise TypeError(f"unknown observation type {type(obs).__name__}")
+
+    def _add_gated(self, s: Sighting) -> bool:
+        """Add the sighting's factor unless its innovation fails the gate (``gate_chi2``)."""
+        gate = self.params.sightings.gate_chi2
+        if math.isfinite(gate):
+            bo, bt = self.builders[s.observer], self.builders[s.target]
+            ko, kt = bo.keyframe_index(s.t_ns), bt.keyframe_index(s.t_ns)
+            keys = [] if ko is None or kt is None else [bo.keys.pose(ko), bt.keys.pose(kt)]
+            if keys and all(self._isam.valueExists(k) for k in keys):
+                d2 = sighting_gate_d2(
+                    self._isam.calculateEstimatePose2(keys[0]),
+                    self._isam.calculateEstimatePose2(keys[1]),
+                    np.asarray(self._isam.marginalCovariance(keys[0])),
+                    np.asarray(self._isam.marginalCovariance(keys[1])),
+                    s.bearing_rad,
+                    s.range_m,
+                    self._sighting_cov,
+                )
+                if d2 > gate:
+                    s.gated = True
+                    log.debug("sighting at %d of robot %d gated out: d2 %.1f", s.t_ns, s.target, d2)
+                    return False
+        return self._add_sighting_factor(s)
 
     def _add_sighting_factor(self, s: Sighting) -> bool:
         bo, bt = self.builders[s.observer], self.builders[s.target]
@@ -477,6 +505,7 @@ class TeamEstimator:
             if anchored:
                 self._flush()
         if self.params.use_sightings:
+            self._flush()
             for s in self._sightings:
                 if (
                     s.factor_index < 0
@@ -484,7 +513,7 @@ class TeamEstimator:
                     and s.observer in self.builders
                     and s.target in self.builders
                 ):
-                    self._add_sighting_factor(s)
+                    self._add_gated(s)
         self._flush()
 
     def _guide(
@@ -597,6 +626,7 @@ class TeamEstimator:
                     in_graph=s.factor_index >= 0,
                     chi2=chi2,
                     rejected=bool(s.factor_index >= 0 and chi2 > gauss.outlier_chi2),
+                    gated=s.gated,
                 )
             )
         return out
@@ -608,12 +638,9 @@ class TeamEstimator:
             return float("nan")
         a = xyt_from_pose2(values.atPose2(bo.keys.pose(ko)))
         c = xyt_from_pose2(values.atPose2(bt.keys.pose(kt)))
-        dx, dy = c[0] - a[0], c[1] - a[1]
-        rng = math.hypot(dx, dy)
-        brg = float(wrap_angle(math.atan2(dy, dx) - a[2]))
-        e_b = float(wrap_angle(brg - s.bearing_rad)) / p.bearing_std_rad
-        e_r = (rng - s.range_m) / p.range_std_m
-        return e_b * e_b + e_r * e_r
+        e = sighting_residual(a, c, s.bearing_rad, s.range_m)
+        e_b, e_r = e[0] / p.bearing_std_rad, e[1] / p.range_std_m
+        return float(e_b * e_b + e_r * e_r)
 
     def estimate(self) -> gtsam.Values:
         """Return the current estimate of every team variable (a copy)."""

@@ -4,7 +4,8 @@ This module owns the range-bearing factor of a sensor with a constant offset, es
 the team (:func:`range_bearing_bias_error`, its residual and Jacobians, and
 :func:`range_bearing_bias_factor`, the GTSAM ``CustomFactor``), and the plane geometry the
 unknown-start alignment uses: a pose interpolated between keyframes (:func:`interp_pose`) and
-the point a sighting lands on (:func:`sighting_end_point`).
+the point a sighting lands on (:func:`sighting_end_point`); and the gate of a sighting
+against the current estimate (:func:`sighting_residual`, :func:`sighting_gate_d2`).
 """
 
 from __future__ import annotations
@@ -117,3 +118,64 @@ __all__ = [
     "range_bearing_bias_factor",
     "sighting_end_point",
 ]
+
+
+def sighting_residual(
+    a_xyt: FloatArray, c_xyt: FloatArray, bearing_rad: float, range_m: float
+) -> FloatArray:
+    """Return ``(bearing, range)`` measured minus predicted for robot ``a`` seeing robot ``c``.
+
+    The bearing difference is wrapped to ``(-pi, pi]``; units rad and metres.
+    """
+    dx, dy = float(c_xyt[0] - a_xyt[0]), float(c_xyt[1] - a_xyt[1])
+    brg = math.atan2(dy, dx) - float(a_xyt[2])
+    return np.array(
+        [float(wrap_angle(bearing_rad - brg)), range_m - math.hypot(dx, dy)], np.float64
+    )
+
+
+def sighting_gate_d2(
+    a: gtsam.Pose2,
+    c: gtsam.Pose2,
+    cov_a: FloatArray,
+    cov_c: FloatArray,
+    bearing_rad: float,
+    range_m: float,
+    meas_cov: FloatArray,
+) -> float:
+    """Mahalanobis distance squared of a sighting against the current estimate (2 dof).
+
+    The innovation ``e = z - h(a, c)`` of robot ``a`` seeing robot ``c`` at
+    ``(bearing_rad, range_m)``, against ``S = Ha Pa Ha^T + Hc Pc Hc^T + R``: ``Pa``, ``Pc``
+    are the poses' marginal covariances in their body frames (GTSAM's, the tangent of
+    ``Pose2.retract``), ``R`` is ``meas_cov`` (bearing, range). The cross-covariance of the
+    two poses is left out (the two marginals are what iSAM2 gives cheaply), so ``S`` is an
+    approximation; the Jacobians are central differences on the retraction.
+    """
+    xa = np.array([a.x(), a.y(), a.theta()])
+    xc = np.array([c.x(), c.y(), c.theta()])
+    e = sighting_residual(xa, xc, bearing_rad, range_m)
+
+    def jac(pose: gtsam.Pose2, other: FloatArray, first: bool) -> FloatArray:
+        h = 1e-6
+        out = np.zeros((2, 3))
+        for k in range(3):
+            d = np.zeros(3)
+            d[k] = h
+            p, m = pose.retract(d), pose.retract(-d)
+            xp = np.array([p.x(), p.y(), p.theta()])
+            xm = np.array([m.x(), m.y(), m.theta()])
+            if first:
+                rp = sighting_residual(xp, other, bearing_rad, range_m)
+                rm = sighting_residual(xm, other, bearing_rad, range_m)
+            else:
+                rp = sighting_residual(other, xp, bearing_rad, range_m)
+                rm = sighting_residual(other, xm, bearing_rad, range_m)
+            diff = rp - rm
+            diff[0] = float(wrap_angle(diff[0]))
+            out[:, k] = -diff / (2 * h)  # d h / d delta (the residual is z - h)
+        return out
+
+    ha, hc = jac(a, xc, True), jac(c, xa, False)
+    s = ha @ cov_a @ ha.T + hc @ cov_c @ hc.T + meas_cov
+    return float(e @ np.linalg.solve(s, e))

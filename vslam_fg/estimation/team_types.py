@@ -55,6 +55,12 @@ class SightingParams:
             estimate exceeds this is reported as rejected by the robust loss (2 dof; 13.82
             is the 99.9 % quantile).
         max_range_m: sightings farther than this are not used, metres.
+        gate_chi2: a sighting whose innovation against the current estimate (the two poses'
+            marginals and the measurement noise; :func:`~vslam_fg.estimation.team_geometry.
+            sighting_gate_d2`) exceeds this Mahalanobis distance squared never enters the
+            graph (2 dof; 13.82 is the 99.9 % quantile; ``inf``: no gate, the robust loss
+            alone). The loss bounds a wrong sighting's pull at convergence; the gate keeps
+            it from moving the online estimate in the first place.
     """
 
     range_std_m: float = 0.15
@@ -63,12 +69,17 @@ class SightingParams:
     loss_k: float = 2.3849
     outlier_chi2: float = 13.82
     max_range_m: float = 10.0
+    gate_chi2: float = 13.82
 
     def __post_init__(self) -> None:
         for name in ("range_std_m", "bearing_std_rad", "loss_k", "outlier_chi2", "max_range_m"):
             v = float(getattr(self, name))
             if not (math.isfinite(v) and v > 0):
                 raise ConfigError(f"sightings.{name} must be positive and finite, got {v}")
+        if not float(self.gate_chi2) > 0:  # inf allowed: no gate
+            raise ConfigError(
+                f"sightings.gate_chi2 must be > 0 (inf: no gate), got {self.gate_chi2}"
+            )
         if self.loss not in ("cauchy", "huber", "none"):
             raise ConfigError(f"sightings.loss must be cauchy, huber or none, got {self.loss!r}")
 
@@ -160,6 +171,7 @@ class SightingRecord:
         in_graph: whether it became a factor.
         chi2: Gaussian squared whitened residual at the final estimate (NaN if not a factor).
         rejected: reported as rejected by the robust loss (``chi2 > outlier_chi2``).
+        gated: kept out of the graph by the gate (``gate_chi2``) when it arrived.
     """
 
     t_ns: int
@@ -170,6 +182,7 @@ class SightingRecord:
     in_graph: bool
     chi2: float
     rejected: bool
+    gated: bool = False
 
 
 @dataclass(kw_only=True)
@@ -180,6 +193,7 @@ class Sighting:
     range_m: float
     bearing_rad: float
     factor_index: int = -1  # position in the team graph, -1 while not a factor
+    gated: bool = False  # refused by the gate against the estimate when it arrived
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -211,11 +225,12 @@ class PendingRobot:
 
 
 def sighting_counts(records: Sequence[SightingRecord]) -> dict[str, int]:
-    """Count sightings: total, in the graph, and rejected by the robust loss."""
+    """Count sightings: total, in the graph, rejected by the robust loss, and gated out."""
     return {
         "sightings": len(records),
         "in_graph": sum(1 for r in records if r.in_graph),
         "rejected_by_loss": sum(1 for r in records if r.rejected),
+        "gated": sum(1 for r in records if r.gated),
     }
 
 

@@ -312,6 +312,12 @@ def team_replay_job(
                 "rejected_of_good": sum(
                     1 for r, b in zip(kept, is_bad, strict=True) if not b and r.rejected
                 ),
+                "gated_of_injected": sum(
+                    1 for r, b in zip(kept, is_bad, strict=True) if b and r.gated
+                ),
+                "gated_of_good": sum(
+                    1 for r, b in zip(kept, is_bad, strict=True) if not b and r.gated
+                ),
                 "good": len(kept) - n_bad,
             }
         doc: dict[str, Any] = {

@@ -13,7 +13,10 @@ Protocol, per link and direction (:mod:`vslam_fg.multirobot.messages`):
   earlier one is still waiting for the line, so a map that changes faster than the link
   sends its latest state, not every intermediate one.
 * The receiver applies each DELTA to the replica under the map conflict rule (idempotent,
-  any order: :mod:`vslam_fg.maps.delta`) and acknowledges its ``seq``.
+  any order: :mod:`vslam_fg.maps.delta`) and acknowledges its ``seq``: on a link per
+  peer, with an ACK at its next step; on a broadcast bus, with one BUS_ACK for every peer
+  at most every ``bus_ack_every_s``, so that the acks a robot sends do not grow by a
+  message per peer.
 * A DELTA or TARGET not acknowledged within ``resend_after_s`` of its last sending is sent
   again. So lost, duplicated or reordered messages leave the replica, in the end, equal to
   the sender's map, as a perfect link would.
@@ -35,6 +38,7 @@ from __future__ import annotations
 
 import heapq
 import logging
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
@@ -52,6 +56,7 @@ from vslam_fg.multirobot.messages import (
     ENVELOPE_BYTES,
     AckBody,
     Body,
+    BusAckBody,
     DeltaBody,
     Message,
     MessageKind,
@@ -87,6 +92,9 @@ class ExchangeParams:
             repeated, seconds.
         thumbs_per_reply: thumbnails per THUMB_REPLY message.
         max_receive_per_step: messages read from a link per step at most.
+        bus_ack_every_s: on a bus, what came from every peer is acknowledged together in
+            one BUS_ACK message at most this often, seconds (less than ``resend_after_s``);
+            on a link per peer, acks go out at the next step.
     """
 
     budget_bps: float = SERIAL_115200_BPS
@@ -97,10 +105,15 @@ class ExchangeParams:
     thumb_retry_s: float = 5.0
     thumbs_per_reply: int = 1
     max_receive_per_step: int = 1000
+    bus_ack_every_s: float = 0.25
 
     def __post_init__(self) -> None:
         if not self.budget_bps > 0:
             raise ConfigError(f"budget_bps must be > 0, got {self.budget_bps}")
+        if not 0.0 <= self.bus_ack_every_s < self.resend_after_s:
+            raise ConfigError(
+                f"bus_ack_every_s must be in [0, resend_after_s), got {self.bus_ack_every_s}"
+            )
         if self.message_bytes < 256 or self.burst_bytes < self.message_bytes:
             raise ConfigError("message_bytes must be >= 256 and burst_bytes >= message_bytes")
         if self.max_message_bytes < self.message_bytes:
@@ -155,6 +168,7 @@ class LinkStats:
 
 _PRIORITY = {
     MessageKind.ACK: 0,
+    MessageKind.BUS_ACK: 0,
     MessageKind.TARGET: 1,
     MessageKind.DELTA: 2,  # landmark chunks; keyframe chunks get 3
     MessageKind.THUMB_REQUEST: 4,
@@ -246,6 +260,7 @@ class MapExchange:
         self._targets: list[tuple[int, TargetBody]] = []
         self._target_id = 0
         self._bus: _Out | None = None
+        self._bus_acked_s = -math.inf
         self.overheard_bytes = 0
         if bus is not None:
             p = self.params
@@ -408,6 +423,8 @@ class MapExchange:
                 self._receive(lk, now_s)
         for o in self._outs():
             self._plan_deltas(o, now_s)
+        if self._bus is not None:
+            self._plan_bus_acks(self._bus, now_s)
         for lk in self._links.values():
             self._plan_link(lk, now_s)
         for o in self._outs():
@@ -461,10 +478,25 @@ class MapExchange:
                 if kind is MessageKind.DELTA:
                     out.unsent_deltas += 1
 
+    def _plan_bus_acks(self, bus: _Out, now_s: float) -> None:
+        """Acknowledge what came from every peer in one BUS_ACK (at most every so often)."""
+        if now_s - self._bus_acked_s < self.params.bus_ack_every_s:
+            return
+        pairs = sorted({(lk.peer, s) for lk in self._links.values() for s in lk.pending_acks})
+        if not pairs:
+            return
+        for lk in self._links.values():
+            lk.pending_acks = []
+        self._bus_acked_s = now_s
+        for a in range(0, len(pairs), 1024):
+            chunk = np.array(pairs[a : a + 1024], np.int64)
+            body = BusAckBody(peers=chunk[:, 0], seqs=chunk[:, 1])
+            self._enqueue(bus, BROADCAST, body, _PRIORITY[MessageKind.BUS_ACK])
+
     def _plan_link(self, lk: _Link, now_s: float) -> None:
         p = self.params
         out = lk.out
-        if lk.pending_acks:
+        if lk.pending_acks and self._bus is None:  # on a bus: BUS_ACK (_plan_bus_acks)
             acks = sorted(set(lk.pending_acks))
             lk.pending_acks = []
             for a in range(0, len(acks), 256):
@@ -590,16 +622,9 @@ class MapExchange:
             lk.replica.witness(b.upto)
             lk.pending_acks.append(msg.seq)
         elif isinstance(b, AckBody):
-            out = lk.out
-            for s in b.seqs.tolist():
-                ent = out.outstanding.get(int(s))
-                if ent is not None:
-                    ent[5].discard(lk.peer)
-                    if not ent[5]:
-                        del out.outstanding[int(s)]
-                w = out.waiting.get(int(s))
-                if w is not None:
-                    w.discard(lk.peer)
+            self._take_acks(lk, b.seqs.tolist())
+        elif isinstance(b, BusAckBody):
+            self._take_acks(lk, b.seqs[b.peers == self.robot].tolist())
         elif isinstance(b, TargetBody):
             lk.pending_acks.append(msg.seq)
             if b.target_id not in lk.seen_targets:
@@ -611,6 +636,19 @@ class MapExchange:
                     lk.thumb_replies.append(int(k))
         else:
             self._take_thumbnails(lk, b)
+
+    def _take_acks(self, lk: _Link, seqs: list[int]) -> None:
+        """Peer ``lk.peer`` received this robot's messages ``seqs``."""
+        out = lk.out
+        for s in seqs:
+            ent = out.outstanding.get(int(s))
+            if ent is not None:
+                ent[5].discard(lk.peer)
+                if not ent[5]:
+                    del out.outstanding[int(s)]
+            w = out.waiting.get(int(s))
+            if w is not None:
+                w.discard(lk.peer)
 
     def _take_thumbnails(self, lk: _Link, b: ThumbReplyBody) -> None:
         tp = self.maps.params.topo

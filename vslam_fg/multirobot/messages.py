@@ -9,7 +9,7 @@ link; it does not authenticate the sender.
 Envelope (all little-endian)::
 
     magic     4 bytes   b"VFGm"
-    version   uint8     MESSAGE_VERSION (1)
+    version   uint8     MESSAGE_VERSION (2; version 1 had no BUS_ACK)
     kind      uint8     MessageKind
     flags     uint16    bit 0: 32-bit landmark ids in a DELTA body; other bits 0
     sender    uint16    robot id
@@ -29,6 +29,9 @@ Bodies:
   (uv f4x2, landmark id) and keyframe tombstones (key, version, origin). Landmark ids are
   int32 when flag bit 0 is set, int64 otherwise. Keyframe summaries carry no thumbnail.
 * ``ACK`` (:class:`AckBody`): ``n uint32, seq uint32[n]``.
+* ``BUS_ACK`` (:class:`BusAckBody`): ``n uint32, peer uint16[n], seq uint32[n]``: on a
+  broadcast bus, one message acknowledges what came from every peer (entry ``i``: message
+  ``seq[i]`` of robot ``peer[i]``), so that acknowledging does not cost a message per peer.
 * ``THUMB_REQUEST`` (:class:`ThumbRequestBody`): ``n uint32, key int64[n]``.
 * ``THUMB_REPLY`` (:class:`ThumbReplyBody`): ``n uint32, key i8[n], version i8[n],
   origin u2[n], nbytes u4[n]``, then the JPEG bytes back to back.
@@ -60,7 +63,7 @@ IntArray = NDArray[np.int64]
 FloatArray = NDArray[np.float64]
 
 MAGIC = b"VFGm"
-MESSAGE_VERSION = 1
+MESSAGE_VERSION = 2
 BROADCAST = 0xFFFF
 FLAG_ID32 = 1
 _ENV = struct.Struct("<4sBBHHHII")
@@ -83,6 +86,7 @@ class MessageKind(enum.IntEnum):
     THUMB_REQUEST = 3
     THUMB_REPLY = 4
     TARGET = 5
+    BUS_ACK = 6
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -104,6 +108,14 @@ class DeltaBody:
 class AckBody:
     """Sequence numbers of messages received (reliable kinds: DELTA, TARGET)."""
 
+    seqs: IntArray
+
+
+@dataclass(frozen=True, kw_only=True)
+class BusAckBody:
+    """On a bus: sequence numbers of messages received, each with the robot that sent it."""
+
+    peers: IntArray
     seqs: IntArray
 
 
@@ -148,11 +160,12 @@ class TargetBody:
     keyframe_key: int = -1
 
 
-Body = DeltaBody | AckBody | ThumbRequestBody | ThumbReplyBody | TargetBody
+Body = DeltaBody | AckBody | BusAckBody | ThumbRequestBody | ThumbReplyBody | TargetBody
 
 _KIND_OF: dict[type, MessageKind] = {
     DeltaBody: MessageKind.DELTA,
     AckBody: MessageKind.ACK,
+    BusAckBody: MessageKind.BUS_ACK,
     ThumbRequestBody: MessageKind.THUMB_REQUEST,
     ThumbReplyBody: MessageKind.THUMB_REPLY,
     TargetBody: MessageKind.TARGET,
@@ -252,6 +265,11 @@ def _encode_body(body: Body, appearance_bytes: int) -> tuple[bytes, int]:
     if isinstance(body, AckBody):
         s = np.asarray(body.seqs, np.int64)
         return _COUNT.pack(s.shape[0]) + _b(s, "<u4"), 0
+    if isinstance(body, BusAckBody):
+        pr, s = np.asarray(body.peers, np.int64), np.asarray(body.seqs, np.int64)
+        if pr.shape != s.shape:
+            raise ValueError(f"BUS_ACK: {pr.shape[0]} peers for {s.shape[0]} seqs")
+        return _COUNT.pack(s.shape[0]) + _b(pr, "<u2") + _b(s, "<u4"), 0
     if isinstance(body, ThumbRequestBody):
         k = np.asarray(body.keys, np.int64)
         return _COUNT.pack(k.shape[0]) + _b(k, "<i8"), 0
@@ -459,6 +477,11 @@ def _decode_body(kind: MessageKind, r: _Reader, flags: int, appearance_bytes: in
         seqs = r.take("<u4", n).astype(np.int64)
         r.done()
         return AckBody(seqs=seqs)
+    if kind is MessageKind.BUS_ACK:
+        peers = r.take("<u2", n).astype(np.int64)
+        seqs = r.take("<u4", n).astype(np.int64)
+        r.done()
+        return BusAckBody(peers=peers, seqs=seqs)
     if kind is MessageKind.THUMB_REQUEST:
         keys = r.take("<i8", n)
         r.done()

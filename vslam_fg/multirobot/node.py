@@ -325,7 +325,12 @@ def scale_node_main(args: dict[str, Any]) -> None:
             "bytes_sent": ex.bytes_sent(),
             "bytes_received": sum(s.bytes_received for s in res.stats.values()),
             "overheard_bytes": ex.overheard_bytes,
-            "resent": sum(s.resent for s in res.stats.values()) if not params.bus else None,
+            # on a bus every peer's stats share the one bus's resend count
+            "resent": (
+                sum(s.resent for s in res.stats.values())
+                if not params.bus
+                else max((s.resent for s in res.stats.values()), default=0)
+            ),
             "merge_s": merge_s,
             "merge_cpu_s": merge_cpu_s,
             "merged_digest": map_digest(merged.maps),

@@ -144,17 +144,30 @@ def save_scale_figure(
     bytes_per_robot_per_s: Sequence[float],
     merge_s: Sequence[float],
     *,
+    bytes_per_own_landmark: Sequence[float] | None = None,
     title: str = "",
 ) -> Path:
-    """Save the scale study: bytes per robot per second and merge time against team size."""
+    """Save the scale study: bytes per robot per second and merge time against team size.
+
+    With ``bytes_per_own_landmark``, the bytes each robot sent per landmark of its own map
+    are drawn against a second axis (dashed): the share of the traffic that is not content.
+    """
     fig = Figure(figsize=(9, 3.6), layout="constrained")
     a, b = fig.subplots(1, 2)
     n = np.asarray(robots, np.float64)
-    a.plot(n, bytes_per_robot_per_s, "o-")
+    a.plot(n, bytes_per_robot_per_s, "o-", label="bytes per robot per s")
     a.set_xlabel("robots")
     a.set_ylabel("bytes sent per robot per second")
     a.set_ylim(bottom=0)
     a.grid(alpha=0.3)
+    if bytes_per_own_landmark is not None:
+        a2 = a.twinx()
+        a2.plot(n, bytes_per_own_landmark, "s--", color="C1", label="bytes per own landmark")
+        a2.set_ylabel("bytes sent per landmark of its own map", color="C1")
+        a2.set_ylim(bottom=0)
+        h1, l1 = a.get_legend_handles_labels()
+        h2, l2 = a2.get_legend_handles_labels()
+        a.legend(h1 + h2, l1 + l2, fontsize=7, loc="lower right")
     m = np.asarray(merge_s, np.float64)
     b.loglog(n, m, "o-", label="merge")
     if n.shape[0] >= 2 and m[0] > 0:
