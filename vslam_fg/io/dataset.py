@@ -91,7 +91,12 @@ from vslam_fg.io.dataset_format import (
     UnknownRobotError,
     check_robot_names,
 )
-from vslam_fg.io.dataset_write import check_dataset_output, is_written_dataset, write_dataset
+from vslam_fg.io.dataset_write import (
+    check_dataset_output,
+    is_written_dataset,
+    update_calibration,
+    write_dataset,
+)
 from vslam_fg.models.unicycle import WheelParams
 from vslam_fg.records import (
     Dataset,
@@ -471,5 +476,6 @@ __all__ = [
     "dataset_robot_names",
     "is_written_dataset",
     "read_dataset",
+    "update_calibration",
     "write_dataset",
 ]

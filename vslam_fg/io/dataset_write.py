@@ -70,6 +70,7 @@ from vslam_fg.io.dataset_format import (
 )
 from vslam_fg.records import (
     Dataset,
+    OdometryStream,
     RobotCalibration,
     RobotData,
 )
@@ -77,6 +78,11 @@ from vslam_fg.records import (
 #: the dataset format's logger: its records keep the name they had before the format
 #: was split into modules (``vslam_fg.io.dataset``).
 logger = logging.getLogger("vslam_fg.io.dataset")
+
+#: an empty odometry stream, to build a robot's calibration tables alone
+_NO_ODOMETRY = OdometryStream(
+    t_ns=np.zeros(0, np.int64), kind="wheel_angles", values=np.zeros((0, 2))
+)
 
 
 def _writer_check(what: str, fn: Any, *args: Any) -> Any:
@@ -630,3 +636,62 @@ def write_dataset(
 
 
 __all__ = ["check_dataset_output", "is_written_dataset", "write_dataset"]
+
+
+def update_calibration(
+    folder: str | os.PathLike[str],
+    robot: str,
+    calibration: RobotCalibration,
+    *,
+    limits: FormatLimits = DEFAULT_LIMITS,
+) -> Path:
+    """Replace one robot's calibration tables in a dataset's ``dataset.toml``, atomically.
+
+    The robot's ``camera``, ``robot_T_cam`` (with its matrix) and ``wheels`` tables are
+    written from ``calibration``; every other key of the file (format, meta, streams, the
+    other robots) is kept. The new file replaces the old one with the atomic writer, so a
+    crash leaves the old calibration or the new one.
+
+    Args:
+        folder: the dataset folder.
+        robot: the robot's name in the dataset.
+        calibration: the new calibration (its camera may be None only if the robot has no
+            camera table and no features).
+        limits: the format's magnitudes (the same ones the writer enforces).
+
+    Returns:
+        The path of ``dataset.toml``.
+
+    Raises:
+        FormatError: the folder has no readable ``dataset.toml``.
+        UnknownRobotError: the robot is not in the dataset.
+        ConfigError: a value beyond the limits, or a camera removed from a robot with features.
+    """
+    from vslam_fg.config import parse_toml
+    from vslam_fg.io.dataset_format import check_robot_names
+
+    path = require_regular_file(Path(folder) / "dataset.toml")
+    doc = parse_toml(read_bytes(path), path)
+    robots = doc.get("robots")
+    if not isinstance(robots, dict):
+        raise FormatError(path, "robots: expected a table")
+    check_robot_names([robot], list(robots), where=str(folder))
+    table = robots[robot]
+    if not isinstance(table, dict):
+        raise FormatError(path, f"robots.{robot}: expected a table")
+
+    def cal_err(key: str, msg: str) -> ConfigError:
+        return ConfigError(f"{key}: {msg}")
+
+    _check_calibration_limits(robot, calibration, limits, cal_err)
+    streams = table.get("streams", [])
+    if calibration.camera is None and isinstance(streams, list) and "features" in streams:
+        raise ConfigError(f"robots.{robot}: has features but the calibration has no camera")
+    fake = RobotData(name=robot, calibration=calibration, odometry=_NO_ODOMETRY)
+    new = _robot_toml(fake, [])
+    for key in ("camera", "robot_T_cam", "wheels"):
+        if key in new:
+            table[key] = new[key]
+        else:
+            table.pop(key, None)
+    return atomic_write_text(path, tomli_w.dumps(doc))
