@@ -498,3 +498,43 @@ def emulate_koala(args: argparse.Namespace) -> int:
     finally:
         emu.close()
     return 0
+
+
+def calibrate_camera(args: argparse.Namespace) -> int:
+    """``vslam-fg calibrate camera SOURCE --board COLSxROWS --square M [--dataset D | --out F]``."""
+    from vslam_fg.files import to_jsonable
+    from vslam_fg.jobs.calibrate import calibrate_camera_job
+
+    cols, rows = args.board
+    _emit(
+        to_jsonable(
+            calibrate_camera_job(
+                Path(args.source),
+                cols,
+                rows,
+                float(args.square),
+                dataset=Path(args.dataset) if args.dataset else None,
+                out=Path(args.out) if args.out else None,
+                robot=args.robot,
+                min_views=int(args.min_views),
+                force=bool(args.force),
+            )
+        )
+    )
+    return 0
+
+
+def calibrate_extrinsic(args: argparse.Namespace) -> int:
+    """``vslam-fg calibrate extrinsic DATASET --landmarks KNOWN.csv [--wheels]``."""
+    from vslam_fg.files import to_jsonable
+    from vslam_fg.jobs.calibrate import calibrate_extrinsic_job
+
+    doc = calibrate_extrinsic_job(
+        Path(args.dataset),
+        Path(args.landmarks),
+        wheels=bool(args.wheels),
+        robot=args.robot,
+        frame_stride=int(args.frame_stride),
+    )
+    _emit(to_jsonable(doc))
+    return 0

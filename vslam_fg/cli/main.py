@@ -83,6 +83,20 @@ def probability(text: str) -> float:
     return v
 
 
+def board_size(text: str) -> tuple[int, int]:
+    """Parse a checkerboard size ``COLSxROWS`` (inner corners, each at least 2)."""
+    parts = text.lower().split("x")
+    try:
+        cols, rows = (int(v) for v in parts)
+    except ValueError:
+        cols = rows = 0
+    if len(parts) != 2 or cols < 2 or rows < 2:
+        raise argparse.ArgumentTypeError(
+            f"expected COLSxROWS inner corners (e.g. 9x6), got {text!r}"
+        )
+    return cols, rows
+
+
 def _add_common(p: argparse.ArgumentParser, *, out_default: str) -> None:
     p.add_argument(
         "--seed",
@@ -487,6 +501,58 @@ def build_parser() -> argparse.ArgumentParser:
     mp.set_defaults(func=_lazy("map_merge"))
 
     p = sub.add_parser(
+        "calibrate",
+        help="calibrate a camera's intrinsics, its mount and the wheels",
+        description="Calibrate the camera intrinsics, the camera mount and the wheels.",
+    )
+    csub = p.add_subparsers(
+        dest="calibrate_command", metavar="CALIBRATE_COMMAND", parser_class=Parser
+    )
+    p.set_defaults(func=None, usage_of=p)
+    cp = csub.add_parser(
+        "camera",
+        help="intrinsics from a checkerboard video or folder of images",
+        description=(
+            "Find a checkerboard in the frames of SOURCE (a video file or a folder of images), "
+            "fit the intrinsics and the distortion with OpenCV, print them as JSON and store "
+            "the intrinsics in a dataset (--dataset) or a TOML file (--out)."
+        ),
+    )
+    cp.add_argument("source", help="video file or folder of images")
+    cp.add_argument(
+        "--board", type=board_size, required=True, help="inner corners, COLSxROWS (e.g. 9x6)"
+    )
+    cp.add_argument("--square", type=positive, required=True, help="square side, metres")
+    where = cp.add_mutually_exclusive_group()
+    where.add_argument("--dataset", default=None, help="store the camera in this dataset")
+    where.add_argument("--out", default=None, help="write the camera to this TOML file")
+    cp.add_argument("--robot", default=None, help="the dataset's robot (if it has several)")
+    cp.add_argument(
+        "--min-views", type=positive_int, default=8, help="fewest views with the board (8)"
+    )
+    cp.add_argument("--force", action="store_true", help="replace an existing --out file")
+    cp.set_defaults(func=_lazy("calibrate_camera"))
+    cp = csub.add_parser(
+        "extrinsic",
+        help="camera mount (and wheels) from a drive past known landmarks",
+        description=(
+            "Estimate robot_T_cam (and with --wheels the wheel radius and axle length) from a "
+            "recorded drive past landmarks at known positions, with one factor graph; store "
+            "them in the dataset. The drive needs turns and landmarks at several heights."
+        ),
+    )
+    cp.add_argument("dataset", help="dataset folder (odometry and features)")
+    cp.add_argument(
+        "--landmarks", required=True, help="known landmarks, CSV id,x_m,y_m,z_m (track ids)"
+    )
+    cp.add_argument("--wheels", action="store_true", help="also estimate the wheels")
+    cp.add_argument("--robot", default=None, help="the dataset's robot (if it has several)")
+    cp.add_argument(
+        "--frame-stride", type=positive_int, default=1, help="use every k-th image frame (1)"
+    )
+    cp.set_defaults(func=_lazy("calibrate_extrinsic"))
+
+    p = sub.add_parser(
         "emulate-koala",
         help="run a Koala robot emulator on a pseudo-terminal",
         description=(
@@ -534,6 +600,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             args.command,
             getattr(args, "map_command", None),
             getattr(args, "team_command", None),
+            getattr(args, "calibrate_command", None),
         )
         if n
     )
