@@ -64,6 +64,46 @@ def _both(*setups: Setup) -> Setup:
     return make
 
 
+def _blank_images(name: str) -> Setup:
+    def make(root: Path) -> None:
+        import cv2
+
+        (root / name).mkdir()
+        ok, buf = cv2.imencode(".png", np.full((120, 160), 200, np.uint8))
+        assert ok
+        (root / name / "a.png").write_bytes(buf.tobytes())
+
+    return make
+
+
+def _folder(name: str) -> Setup:
+    def make(root: Path) -> None:
+        (root / name).mkdir()
+
+    return make
+
+
+def _odometry_only(name: str) -> Setup:
+    def make(root: Path) -> None:
+        from vslam_fg.io.dataset import read_dataset, write_dataset
+
+        ds = read_dataset(root / "ds")
+        robots = {
+            n: dataclasses.replace(r, features=None, track_truth=None, images=None)
+            for n, r in ds.robots.items()
+        }
+        write_dataset(dataclasses.replace(ds, robots=robots), root / name)
+
+    return make
+
+
+#: a known-landmark file whose ids no track has
+_UNSEEN = "id,x_m,y_m,z_m\n999999,1.0,2.0,0.5\n"
+
+_CAM = ["calibrate", "camera"]
+_BOARD = ["--board", "9x6", "--square", "0.03"]
+
+
 def _bad_thumbnail_map(root: Path) -> None:
     maps = synthetic_maps(np.random.default_rng(0), n_landmarks=20, n_keyframes=4, loops=1)
     kf = maps.topo.keyframe(0)
@@ -356,6 +396,59 @@ CASES: list[tuple[str, list[str], Setup, str]] = [
         ["navigate", "--map", "m.vsfgmap", "--explain-goal", "--strict"],
         _nothing,
         "--goal",
+    ),
+    ("calibrate alone", ["calibrate"], _nothing, "choose a command"),
+    ("calibrate camera missing source", [*_CAM, "none.avi", *_BOARD], _nothing, "none.avi"),
+    (
+        "calibrate camera bad board",
+        [*_CAM, "v.avi", "--board", "9by6", "--square", "0.03"],
+        _nothing,
+        "COLSxROWS",
+    ),
+    (
+        "calibrate camera zero square",
+        [*_CAM, "v.avi", "--board", "9x6", "--square", "0"],
+        _nothing,
+        "positive",
+    ),
+    ("calibrate camera no board", [*_CAM, "blank", *_BOARD], _blank_images("blank"), "found in 0"),
+    ("calibrate camera empty folder", [*_CAM, "empty", *_BOARD], _folder("empty"), "no image"),
+    ("calibrate camera not a video", [*_CAM, "afile", *_BOARD], _file("afile"), "afile"),
+    (
+        "calibrate camera dataset and out",
+        [*_CAM, "blank", *_BOARD, "--dataset", "ds", "--out", "c.toml"],
+        _blank_images("blank"),
+        "not allowed with",
+    ),
+    (
+        "calibrate extrinsic missing landmarks",
+        ["calibrate", "extrinsic", "ds", "--landmarks", "none.csv"],
+        _nothing,
+        "none.csv",
+    ),
+    (
+        "calibrate extrinsic missing dataset",
+        ["calibrate", "extrinsic", "missing", "--landmarks", "k.csv"],
+        _file("k.csv", _UNSEEN),
+        "no such folder",
+    ),
+    (
+        "calibrate extrinsic no features",
+        ["calibrate", "extrinsic", "odo", "--landmarks", "k.csv"],
+        _both(_odometry_only("odo"), _file("k.csv", _UNSEEN)),
+        "no features stream",
+    ),
+    (
+        "calibrate extrinsic unseen landmarks",
+        ["calibrate", "extrinsic", "ds", "--landmarks", "k.csv"],
+        _file("k.csv", _UNSEEN),
+        "known landmark",
+    ),
+    (
+        "calibrate extrinsic empty landmarks",
+        ["calibrate", "extrinsic", "ds", "--landmarks", "k.csv"],
+        _file("k.csv", "id,x_m,y_m,z_m\n"),
+        "no landmarks",
     ),
     (
         "emulator bad dialect",
