@@ -21,7 +21,7 @@ from numpy.typing import NDArray
 
 from vslam_fg.errors import ConfigError
 from vslam_fg.files import atomic_write_bytes
-from vslam_fg.geometry.camera import PinholeCamera
+from vslam_fg.geometry.camera import PinholeCamera, project
 
 FloatArray = NDArray[np.float64]
 UInt8Array = NDArray[np.uint8]
@@ -78,14 +78,8 @@ def _outline(cols: int, rows: int, square_m: float, margin: float) -> FloatArray
 
 
 def _project(camera: PinholeCamera, view: BoardView, p: FloatArray) -> FloatArray:
-    q = p @ view.cam_R_board.T + view.cam_t_board
-    return np.stack(
-        [
-            camera.cx_px + camera.fx_px * q[:, 0] / q[:, 2],
-            camera.cy_px + camera.fy_px * q[:, 1] / q[:, 2],
-        ],
-        axis=-1,
-    )
+    """Pixels (N, 2) of board-frame points, eq. (1) through ``geometry.camera.project``."""
+    return project(camera, p @ view.cam_R_board.T + view.cam_t_board)
 
 
 def random_views(
