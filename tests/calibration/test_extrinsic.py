@@ -133,3 +133,28 @@ def test_straight_drive_leaves_the_offsets_undetermined(drive: Dataset, tmp_path
     with pytest.raises(DegenerateError, match=r"forward_m.*turns"):
         calibrate_extrinsic_job(folder, known)
     assert (folder / "dataset.toml").read_bytes() == before
+
+
+def test_mis_surveyed_landmarks_are_gated_out(drive: Dataset) -> None:
+    """Five landmarks of the file 0.5 m off: their observations are dropped, the rest holds."""
+    r = drive.robots["robot0"]
+    assert r.calibration.camera is not None and r.features is not None
+    assert drive.landmarks is not None
+    seen, counts = np.unique(r.features.track_id, return_counts=True)
+    busiest = seen[np.argsort(counts)[-5:]]
+    xyz = drive.landmarks.xyz_m.copy()
+    bad = np.isin(drive.landmarks.id, busiest)
+    xyz[bad, :2] += 0.5
+    wrong = dataclasses.replace(drive.landmarks, xyz_m=xyz)
+    res = calibrate_extrinsic(
+        camera=r.calibration.camera,
+        mount=NOMINAL_MOUNT,
+        wheels=TRUE_WHEELS,
+        odometry=r.odometry,
+        features=r.features,
+        landmarks=wrong,
+    )
+    assert res.n_rejected >= int(np.sort(counts)[-5:].sum() * 0.8)
+    err = res.robot_T_cam[:3, 3] - TRUE_MOUNT.robot_T_cam()[:3, 3]
+    assert np.linalg.norm(err) <= TRANS_TOL_M, err
+    assert _rotation_error_rad(res.robot_T_cam) <= ANGLE_TOL_RAD

@@ -172,7 +172,8 @@ class ExtrinsicResult:
         wheels: the estimated wheels (None: the wheels were held at the nominal ones).
         wheel_std: (2,) marginal stds of (radius, axle), metres (NaN when not estimated).
         start_pose_xyt: (3,) the estimated first pose.
-        rms_px: reprojection RMS of the observations kept, pixels.
+        rms_px: reprojection RMS of the observations kept (of the 2-D residual's length, so
+            about ``sqrt(2) pixel_std_px`` when the model fits), pixels.
         n_frames: pose variables.
         n_observations: observations kept.
         n_rejected: observations dropped by the gate.

@@ -186,6 +186,7 @@ def calibrate_extrinsic_job(
     from vslam_fg.io.dataset import read_dataset, update_calibration
     from vslam_fg.io.landmarks import read_landmarks
 
+    known = read_landmarks(landmarks)
     ds = read_dataset(dataset)
     name = _pick_robot(ds, robot, dataset)
     data = ds.robots[name]
@@ -194,7 +195,6 @@ def calibrate_extrinsic_job(
         raise DegenerateError(f"{dataset}: robot {name} has no camera table")
     if data.features is None:
         raise DegenerateError(f"{dataset}: robot {name} has no features stream")
-    known = read_landmarks(landmarks)
     params = ExtrinsicParams(frame_stride=frame_stride)
     res = calibrate_extrinsic(
         camera=cal.camera,
