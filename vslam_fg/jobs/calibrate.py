@@ -196,16 +196,19 @@ def calibrate_extrinsic_job(
     if data.features is None:
         raise DegenerateError(f"{dataset}: robot {name} has no features stream")
     params = ExtrinsicParams(frame_stride=frame_stride)
-    res = calibrate_extrinsic(
-        camera=cal.camera,
-        mount=cal.mount,
-        wheels=cal.wheels,
-        odometry=data.odometry,
-        features=data.features,
-        landmarks=known,
-        estimate_wheels=wheels,
-        params=params,
-    )
+    try:
+        res = calibrate_extrinsic(
+            camera=cal.camera,
+            mount=cal.mount,
+            wheels=cal.wheels,
+            odometry=data.odometry,
+            features=data.features,
+            landmarks=known,
+            estimate_wheels=wheels,
+            params=params,
+        )
+    except DegenerateError as exc:
+        raise DegenerateError(f"{dataset} robot {name} with {landmarks}: {exc}") from None
     weak = check_identifiable(res, params)
     stored_names = ("forward_m", "height_m", "wheel_radius_m", "axle_length_m")
     refuse = [w for w in weak if w.split(" ", 1)[0] in stored_names]
