@@ -70,7 +70,12 @@ def one_seed(seed: int, root: Path) -> dict[str, Any]:
     ds = simulate(dataclasses.replace(sc, robots=(rb,), max_duration_s=30.0), seed=seed)
     assert ds.landmarks is not None
     known = write_landmarks(root / "known.csv", ds.landmarks)
-    out: dict[str, Any] = {"seed": seed, "camera_rel_err": cam_err, "camera_rms_px": cam["rms_px"]}
+    out: dict[str, Any] = {
+        "seed": seed,
+        "camera_rel_err": cam_err,
+        "camera_std_px": {n: k[f"{n}_std"] for n in cam_err},
+        "camera_rms_px": cam["rms_px"],
+    }
     for wheels in (False, True):
         robots = {
             n: dataclasses.replace(

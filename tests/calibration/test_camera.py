@@ -40,6 +40,10 @@ def test_intrinsics_from_images_within_1_percent(tmp_path: Path) -> None:
     write_board_images(tmp_path / "imgs", TRUTH, views, COLS, ROWS, SQUARE_M, rng)
     res = calibrate_camera(tmp_path / "imgs", Board(cols=COLS, rows=ROWS, square_m=SQUARE_M))
     _close(res.camera)
+    # OpenCV's stds of fx, fy, cx, cy are honest here: each error within four of them
+    c = res.camera
+    err = np.array([c.fx_px - 600.0, c.fy_px - 612.0, c.cx_px - 328.0, c.cy_px - 236.0])
+    assert np.all(np.abs(err) <= 4 * res.std_px), (err, res.std_px)
     assert (res.camera.width_px, res.camera.height_px) == (640, 480)
     assert res.views_used == 20 and res.views_no_board == 0
     assert res.rms_px < 0.2
@@ -59,6 +63,7 @@ def test_cli_video_into_dataset_and_out_file(
         assert main([*argv, "--dataset", str(folder)]) == 0
     doc = json.loads(buf.getvalue())
     assert doc["views_used"] == 16 and doc["views_rejected"] == 0
+    assert 0 < doc["intrinsics"]["fx_px_std"] < 2.0
     assert doc["distortion"]["stored"] is False and set(doc["distortion"]) >= {"k1", "k2"}
     after = read_dataset(folder).robots["robot0"].calibration
     assert after.camera is not None and before.camera is not None

@@ -113,6 +113,10 @@ def calibrate_camera_job(
         "height_px": cam.height_px,
     }
     distortion = dict(zip(DISTORTION_NAMES, map(float, result.distortion), strict=True))
+    intrinsics_std = {
+        f"{n}_std": float(v)
+        for n, v in zip(("fx_px", "fy_px", "cx_px", "cy_px"), result.std_px, strict=True)
+    }
     if out is not None:
         doc = {
             "camera": {
@@ -146,7 +150,7 @@ def calibrate_camera_job(
         "views_rejected": result.views_no_board + result.views_rejected,
         "views_no_board": result.views_no_board,
         "views_rejected_rms": result.views_rejected,
-        "intrinsics": intrinsics,
+        "intrinsics": {**intrinsics, **intrinsics_std},
         "distortion": {
             **distortion,
             "max_displacement_px": result.max_distortion_px,

@@ -52,8 +52,6 @@ class Board:
     def __post_init__(self) -> None:
         if self.cols < 2 or self.rows < 2:
             raise ConfigError(f"a board needs at least 2x2 inner corners, got {self}")
-        if self.cols == self.rows:
-            log.debug("square board %dx%d: its orientation is ambiguous", self.cols, self.rows)
         if not (math.isfinite(self.square_m) and self.square_m > 0):
             raise ConfigError(f"square size must be positive, got {self.square_m}")
 
@@ -94,6 +92,8 @@ class CameraCalibration:
     Attributes:
         camera: the intrinsics (the distortion-free model).
         distortion: (5,) ``k1, k2, p1, p2, k3`` (OpenCV's model; not part of ``camera``).
+        std_px: (4,) standard deviations of ``fx, fy, cx, cy`` (OpenCV's, from the fit's
+            Jacobian and residual), pixels.
         rms_px: reprojection RMS of the views used, pixels (OpenCV's: per coordinate pair).
         frames: frames examined.
         views_used: views in the final fit.
@@ -105,6 +105,7 @@ class CameraCalibration:
 
     camera: PinholeCamera
     distortion: FloatArray
+    std_px: FloatArray
     rms_px: float
     frames: int
     views_used: int
@@ -182,13 +183,13 @@ def _fit(
     img: list[NDArray[np.float32]],
     size: tuple[int, int],
     fix_k3: bool,
-) -> tuple[float, FloatArray, FloatArray, FloatArray]:
-    """Return ``(rms, K, dist (5,), per-view rms)``."""
+) -> tuple[float, FloatArray, FloatArray, FloatArray, FloatArray]:
+    """Return ``(rms, K, dist (5,), std of (fx, fy, cx, cy) (4,), per-view rms)``."""
     import cv2
 
     flags = cv2.CALIB_FIX_K3 if fix_k3 else 0
     crit = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 100, 1e-12)
-    rms, K, dist, rvecs, tvecs = cv2.calibrateCamera(
+    rms, K, dist, rvecs, tvecs, std_in, _std_ex, _per = cv2.calibrateCameraExtended(
         obj, img, size, np.eye(3), np.zeros(5), flags=flags, criteria=crit
     )
     per_view = np.empty(len(obj))
@@ -196,7 +197,13 @@ def _fit(
         proj, _ = cv2.projectPoints(o, rvecs[i], tvecs[i], K, dist)
         d = proj.reshape(-1, 2) - m.reshape(-1, 2)
         per_view[i] = math.sqrt(float(np.mean(np.sum(d**2, axis=-1))))
-    return float(rms), np.asarray(K, np.float64), np.asarray(dist, np.float64).ravel()[:5], per_view
+    return (
+        float(rms),
+        np.asarray(K, np.float64),
+        np.asarray(dist, np.float64).ravel()[:5],
+        np.asarray(std_in, np.float64).ravel()[:4],
+        per_view,
+    )
 
 
 def _max_distortion_px(K: FloatArray, dist: FloatArray, size: tuple[int, int]) -> float:
@@ -254,7 +261,7 @@ def calibrate_camera(
             f"{source}: the {board.cols}x{board.rows} board was found in {len(obj)} of "
             f"{frames} frames; need at least {p.min_views} (check --board: inner corners)"
         )
-    rms, K, dist, per_view = _fit(obj, img, size, p.fix_k3)
+    rms, K, dist, std, per_view = _fit(obj, img, size, p.fix_k3)
     keep = per_view <= p.max_view_rms_px
     rejected = int((~keep).sum())
     if rejected:
@@ -265,7 +272,7 @@ def calibrate_camera(
             )
         obj = [o for o, k in zip(obj, keep, strict=True) if k]
         img = [m for m, k in zip(img, keep, strict=True) if k]
-        rms, K, dist, per_view = _fit(obj, img, size, p.fix_k3)
+        rms, K, dist, std, per_view = _fit(obj, img, size, p.fix_k3)
     camera = PinholeCamera(
         fx_px=float(K[0, 0]),
         fy_px=float(K[1, 1]),
@@ -279,6 +286,7 @@ def calibrate_camera(
     return CameraCalibration(
         camera=camera,
         distortion=dist,
+        std_px=std,
         rms_px=rms,
         frames=frames,
         views_used=len(obj),
