@@ -153,8 +153,12 @@ def main(argv: list[str] | None = None) -> int:
         for r in m["comparison"]:
             row = {**r, **single_rows.get(r["robot"], {})}
             raw = r.get("team_landmark_rmse_raw_m") is not None
-            row["single_landmark_rmse_m"] = row.get(
-                "single_landmark_rmse_raw_m" if raw else "single_landmark_rmse_aligned_m"
+            own = row.get("single_landmark_rmse_raw_m" if raw else "single_landmark_rmse_aligned_m")
+            # a case run without the baseline takes the stored single-robot figure
+            row["single_landmark_rmse_m"] = (
+                own
+                if own is not None
+                else single_rows.get(r["robot"], {}).get("single_landmark_rmse_m")
             )
             rows.append(row)
         doc["cases"][case] = {
