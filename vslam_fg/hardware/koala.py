@@ -231,6 +231,9 @@ class KoalaDriver:
     Attributes:
         round_trips_ns: request round-trip times of the successful requests (the latest
             100 000), nanoseconds.
+        n_requests: requests sent (each attempt counts; the ``B`` markers after retries
+            and the emergency stops do not).
+        n_retries: resends after a timeout or a garbled reply.
     """
 
     def __init__(
@@ -258,6 +261,9 @@ class KoalaDriver:
         self._old_handlers: dict[int, Any] = {}
         self._disconnected = False
         self.round_trips_ns: collections.deque[int] = collections.deque(maxlen=100_000)
+        self.n_requests = 0
+        self.n_retries = 0
+        self._fired_before = 0
 
     @classmethod
     def open(
@@ -295,6 +301,11 @@ class KoalaDriver:
         return self.info.units
 
     @property
+    def watchdog_fired(self) -> int:
+        """How many times the watchdog stopped the motors (over every ``with`` block)."""
+        return self._fired_before + (self._watchdog.fired if self._watchdog is not None else 0)
+
+    @property
     def last_speeds(self) -> WheelSpeeds:
         """The last speed command acknowledged by the robot."""
         return self._last_speeds
@@ -319,6 +330,8 @@ class KoalaDriver:
         problem = "no attempt"
         with self._lock:
             for attempt in range(attempts):
+                self.n_requests += 1
+                self.n_retries += int(attempt > 0)
                 try:
                     if attempt:
                         time.sleep(self._link.settle_s)
@@ -453,6 +466,7 @@ class KoalaDriver:
         """Stop the watchdog, restore the signal handlers and close the transport."""
         if self._watchdog is not None:
             self._watchdog.stop()
+            self._fired_before += self._watchdog.fired
             self._watchdog = None
         if self._old_handlers and threading.current_thread() is threading.main_thread():
             for sig, handler in self._old_handlers.items():

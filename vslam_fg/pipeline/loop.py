@@ -71,12 +71,17 @@ class RawReadings:
         wheel_angles_rl: (2,) accumulated (right, left) encoder angles, rad (None: none).
         image: the camera's tracked features of an image taken at ``t_ns`` (None: no image).
         truth_xyt: (3,) the true pose (simulation only; for scoring and logging).
+        command_ns: host monotonic clock when the robot acknowledged the tick's command (a
+            robot source; None otherwise), for the latency figure.
+        image_ns: host monotonic clock when the tick's image arrived (a robot source).
     """
 
     t_ns: int
     wheel_angles_rl: FloatArray | None
     image: PixelObservations | None
     truth_xyt: FloatArray | None
+    command_ns: int | None = None
+    image_ns: int | None = None
 
 
 #: The front end: observations or image frames in, the observations the estimator sees out.

@@ -11,7 +11,9 @@ One tick of :func:`drive_route` (:func:`vslam_fg.pipeline.loop.run_loop`) per od
    slip; its quantised encoder readings become one odometry arc for the estimator, and at the
    camera rate the simulated camera (:class:`vslam_fg.sim.sensors.SimCamera`: pixel noise,
    mismatched tracks, occlusion, as in every simulated recording) images the world from the
-   true pose;
+   true pose. Any :class:`DrivenSource` does: the robot
+   (:class:`vslam_fg.pipeline.robot_source.RobotSource`, a Koala or its emulator on the wall
+   clock) drives through the same code;
 4. the front end keeps only the tracks whose ids are landmarks of the robot's map
    (:class:`KnownLandmarks`: localisation in a known map; mismatched tracks carry fresh ids
    and are never matched);
@@ -36,7 +38,7 @@ import dataclasses
 import logging
 import math
 from collections.abc import Callable, Sequence
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -58,7 +60,7 @@ from vslam_fg.pipeline.goals import (
     plan_goal,
     strict_refusal,
 )
-from vslam_fg.pipeline.loop import Recorder, run_loop
+from vslam_fg.pipeline.loop import Recorder, Source, run_loop
 from vslam_fg.pipeline.navmetrics import DriveCounters, DriveResult, merge_drives
 from vslam_fg.pipeline.navparams import (
     NavParams,
@@ -81,6 +83,37 @@ FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
 Progress = Callable[[float], None]
 GoalCallback = Callable[[int, dict[str, Any], DriveResult | None, list[SubGoal]], None]
+
+
+class DrivenSource(Source, Protocol):
+    """A closed-loop source that navigation can drive: the simulated robot, or the robot.
+
+    Attributes:
+        t_ns: the source's time now (its last odometry reading), nanoseconds.
+        dt_s: its tick (odometry and control) period, seconds.
+        path_length_m: true distance driven so far (scoring only; NaN when unknown).
+    """
+
+    @property
+    def t_ns(self) -> int:
+        """The source's time now, nanoseconds."""
+        ...
+
+    @property
+    def dt_s(self) -> float:
+        """Tick period, seconds."""
+        ...
+
+    @property
+    def path_length_m(self) -> float:
+        """True distance driven so far, metres (NaN when unknown)."""
+        ...
+
+
+def _true_now(source: DrivenSource) -> FloatArray:
+    """The source's true pose (scoring only); NaN where a source has none (a real robot)."""
+    t = source.truth_xyt()
+    return np.full(3, np.nan) if t is None else np.asarray(t, np.float64).reshape(3).copy()
 
 
 class KnownLandmarks:
@@ -190,7 +223,7 @@ def make_source(
 
 
 def drive_route(
-    source: SimSource,
+    source: DrivenSource,
     estimator: Estimator,
     follower: RouteFollower,
     front_end: KnownLandmarks,
@@ -204,7 +237,7 @@ def drive_route(
     """Run the closed loop over a route until done (see the module docstring).
 
     Args:
-        source: the simulated robot (its clock and pose advance).
+        source: the simulated robot or the robot (its clock and pose advance).
         estimator: the estimator, already at the robot's time.
         follower: the route follower.
         front_end: keeps the observations of mapped landmarks.
@@ -217,14 +250,13 @@ def drive_route(
     Returns:
         The result of the drive.
     """
-    sim = source.robot
     camera, mount = robot.camera, robot.mount
-    t_start = sim.t_ns
-    length0 = sim.path_length_m
+    t_start = source.t_ns
+    length0 = source.path_length_m
     ctl = NavController(
         follower,
         NavControlParams(
-            dt_s=sim.dt_s,
+            dt_s=source.dt_s,
             refuse_patience_s=params.refuse_patience_s,
             min_features=params.min_features,
             drop_margin_rad=math.radians(params.drop_margin_deg),
@@ -236,7 +268,7 @@ def drive_route(
         t0_ns=t_start,
     )
     counters = DriveCounters(ctl, world, camera, mount, delta_rad)
-    max_ticks = math.ceil(params.max_duration_s / sim.dt_s)
+    max_ticks = math.ceil(params.max_duration_s / source.dt_s)
     res = run_loop(
         source,
         estimator,
@@ -245,18 +277,18 @@ def drive_route(
         recorders=[counters, *recorders],
         max_ticks=max_ticks,
     )
-    ctl.finish(sim.t_ns)
+    ctl.finish(source.t_ns)
     for lg in ctl.legs:
         lg["fov_violations"] = counters.leg_violations.get(int(lg["serial"]), 0)
         log.debug("leg %s", lg)
     est = res.final
     return DriveResult(
         status=ctl.status,
-        final_true_xyt=sim.pose_xyt.copy(),
+        final_true_xyt=_true_now(source),
         final_est_xyt=est.mean_xyt.copy(),
         final_cov=est.cov.copy(),
-        duration_s=(sim.t_ns - t_start) * 1e-9,
-        path_length_m=sim.path_length_m - length0,
+        duration_s=(source.t_ns - t_start) * 1e-9,
+        path_length_m=source.path_length_m - length0,
         n_switches=follower.n_switches,
         n_legs_done=follower.index + int(ctl.status == "reached"),
         min_features_final=counters.min_final,
@@ -289,7 +321,8 @@ def navigate_goals(
     robot_index: int = 0,
     add_nodes: bool = True,
     progress: Progress | None = None,
-    source: SimSource | None = None,
+    source: DrivenSource | None = None,
+    calibration: RobotCalibration | None = None,
     on_goal: GoalCallback | None = None,
     recorders: Sequence[Recorder] = (),
 ) -> list[dict[str, Any]]:
@@ -310,7 +343,8 @@ def navigate_goals(
         robot_index: which robot of the scenario.
         add_nodes: add reached unmapped goals to the topological map.
         progress: called with the fraction of goals done.
-        source: the simulated robot to drive (a new one at ``start_xyt`` when None).
+        source: the robot to drive (a new simulated one at ``start_xyt`` when None).
+        calibration: the camera and mount the estimator uses (None: the scenario robot's).
         on_goal: called after each goal with ``(index, record, drive result or None,
             the route's sub-goals as the follower ended them)``.
         recorders: more recorders for every drive (e.g. a live log).
@@ -326,14 +360,13 @@ def navigate_goals(
     front_end = KnownLandmarks(known.id)
     if source is None:
         source = make_source(scenario, robot, start_xyt, rng, pixel_std_px=p.pixel_std_px)
-    sim = source.robot
     est_xyt = np.asarray(start_xyt, np.float64).reshape(3).copy()
     std_xy, std_th = p.start_std_xy_m, p.start_std_theta_rad
     last_ids: IntArray | None = None
     records: list[dict[str, Any]] = []
-    calib = calibration_of(robot)
+    calib = calibration or calibration_of(robot)
     for i, goal in enumerate(goals):
-        start_true = sim.pose_xyt.copy()
+        start_true = _true_now(source)
         # a fresh snapshot: reached unmapped goals add keyframes
         covisible = covisibility(maps, p.virtual)
         evidence: Evidence | None = None
@@ -416,10 +449,10 @@ def navigate_goals(
             continue
         cfg = nav_config(robot, p, start_std_xy_m=std_xy, start_std_theta_rad=std_th)
         est = build_estimator(
-            p.estimator, calib, cfg, known, start_xyt=est_xyt, t0_ns=int(sim.t_ns)
+            p.estimator, calib, cfg, known, start_xyt=est_xyt, t0_ns=int(source.t_ns)
         )
-        length0 = sim.path_length_m
-        t_goal0 = sim.t_ns
+        length0 = source.path_length_m
+        t_goal0 = source.t_ns
         legs: list[dict[str, Any]] = []
         drives: list[DriveResult] = []
         n_replans = 0
@@ -432,8 +465,8 @@ def navigate_goals(
                 evidence=evidence,
                 min_depth=min_depth,
             )
-            left = p.max_duration_s - (sim.t_ns - t_goal0) * 1e-9
-            pr = dataclasses.replace(p, max_duration_s=max(left, sim.dt_s))
+            left = p.max_duration_s - (source.t_ns - t_goal0) * 1e-9
+            pr = dataclasses.replace(p, max_duration_s=max(left, source.dt_s))
             res = drive_route(
                 source,
                 est,
@@ -471,8 +504,8 @@ def navigate_goals(
             info = {**info, **info2}
         res = merge_drives(
             drives,
-            path_length_m=sim.path_length_m - length0,
-            duration_s=(sim.t_ns - t_goal0) * 1e-9,
+            path_length_m=source.path_length_m - length0,
+            duration_s=(source.t_ns - t_goal0) * 1e-9,
             legs=legs,
         )
         info["n_goal_replans"] = n_replans
@@ -483,7 +516,7 @@ def navigate_goals(
             rec["new_node_key"] = add_goal_node(
                 maps,
                 robot=robot_index,
-                t_ns=int(sim.t_ns),
+                t_ns=int(source.t_ns),
                 world_T_robot=res.final_est_xyt,
                 landmark_id=res.last_obs.track_id,
                 uv_px=res.last_obs.uv_px,

@@ -96,6 +96,21 @@ class SimSource:
         self.name = name
         self._raw: RawReadings | None = None
 
+    @property
+    def t_ns(self) -> int:
+        """The simulated clock now, nanoseconds."""
+        return self.robot.t_ns
+
+    @property
+    def dt_s(self) -> float:
+        """Odometry (tick) period, seconds."""
+        return self.robot.dt_s
+
+    @property
+    def path_length_m(self) -> float:
+        """True distance driven, metres (scoring only)."""
+        return self.robot.path_length_m
+
     def first_readings(self) -> RawReadings:
         """Return the readings before the first tick (the recording's first odometry row)."""
         return RawReadings(
