@@ -498,3 +498,57 @@ def emulate_koala(args: argparse.Namespace) -> int:
     finally:
         emu.close()
     return 0
+
+
+def _parse_route(text: str) -> list[int]:
+    """``A,B,C``: keyframe keys (integers)."""
+    from vslam_fg.errors import ConfigError
+
+    try:
+        keys = [int(t) for t in text.split(",")]
+    except ValueError:
+        keys = []
+    if not keys:
+        raise ConfigError(f"route {text!r}: expected keyframe keys A,B,C (integers)")
+    return keys
+
+
+def robot(args: argparse.Namespace) -> int:
+    """``vslam-fg robot --port DEV --camera SRC [--dry-run] goto X,Y,THETA | route A,B,C``."""
+    from vslam_fg.errors import ConfigError
+    from vslam_fg.jobs.robot import parse_port, robot_dry_run, robot_goto_job
+
+    port = parse_port(args.port, args.dialect)
+    if args.fault and not port.emulated:
+        raise ConfigError("--fault injects faults into the emulator: only with --port emulate")
+    seed = 0 if args.seed is None else int(args.seed)
+    action = args.robot_command
+    if args.dry_run:
+        if action is not None:
+            raise ConfigError(f"--dry-run drives nothing: not with '{action}'")
+        _emit(robot_dry_run(port, args.camera, scenario=args.scenario, baud=args.baud, seed=seed))
+        return 0
+    if action is None:
+        raise ConfigError("give an action: goto X,Y,THETA or route A,B,C (or --dry-run)")
+    goals = [_parse_goal(g) for g in args.goals] if action == "goto" else _parse_route(args.route)
+    if not args.map:
+        raise ConfigError("--map MAP: the robot localises in a saved map (build one with navigate)")
+    doc = robot_goto_job(
+        port,
+        args.camera,
+        goals,
+        map_path=Path(args.map),
+        out=Path(args.out),
+        scenario=args.scenario,
+        record=Path(args.record) if args.record else None,
+        baud=args.baud,
+        faults=tuple(args.fault),
+        seed=seed,
+        rate_hz=args.rate,
+        deadline_s=float(args.deadline_s),
+        max_seconds=float(args.max_seconds),
+        force=bool(args.force),
+        command=_command_line(),
+    )
+    _emit(doc)
+    return 0

@@ -499,6 +499,82 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--seed", type=nonneg_int, default=0, help="seed of the wheel slip")
     p.set_defaults(func=_lazy("emulate_koala"))
+
+    p = sub.add_parser(
+        "robot",
+        help="the online loop on a Koala (or its emulator): probe it, or drive to goals in a map",
+        description=(
+            "Run the one loop with the robot as its source: camera, front end, iSAM2 "
+            "localising in a saved map (--map) and the navigation controller, at the control "
+            "rate on the wall clock. Any fault stops the motors, ends the run with a one-line "
+            "error, and keeps the drive recorded so far (a dataset for 'vslam-fg replay'). "
+            "--port emulate runs the Koala emulator in this process; --camera sim then images "
+            "the scenario's world from the emulator's true pose. Writes DIR/robot.json and "
+            "DIR/drive/; prints robot.json."
+        ),
+    )
+    p.add_argument(
+        "--port",
+        required=True,
+        metavar="DEV",
+        help="serial device, pyserial URL, or emulate / emulate:classic (the in-process emulator)",
+    )
+    p.add_argument(
+        "--camera",
+        default="sim",
+        metavar="SRC",
+        help="sim (with --port emulate), or an OpenCV source: a device index, a video file or "
+        "a URL (probed with --dry-run; driving from real images is not built)",
+    )
+    p.add_argument(
+        "--dialect",
+        choices=["auto", "koala2.5", "classic"],
+        default="auto",
+        help="protocol dialect (default: detect from the B reply)",
+    )
+    p.add_argument("--baud", type=positive_int, default=None, help="baud rate (default: dialect's)")
+    p.add_argument(
+        "--dry-run",
+        action="store_true",
+        help="check the port and the camera, print what they are (JSON), drive nothing",
+    )
+    p.add_argument("--map", default=None, metavar="MAP", help="the saved map to localise in")
+    p.add_argument("--scenario", default="office", help="the robot (and the emulator's world)")
+    p.add_argument(
+        "--record",
+        default=None,
+        metavar="DIR",
+        help="write the recorded drive here (default: OUT/drive)",
+    )
+    p.add_argument(
+        "--fault",
+        action="append",
+        default=[],
+        metavar="KIND[@N]",
+        help="with --port emulate: inject drop, garble, stall, slow or disconnect after N "
+        "requests, on enough requests in a row to exhaust the driver's retries (repeatable)",
+    )
+    p.add_argument(
+        "--rate", type=positive, default=None, help="control rate, Hz (default: odometry rate)"
+    )
+    p.add_argument(
+        "--deadline-s",
+        type=positive,
+        default=0.1,
+        help="the watchdog stops the motors after this long with no command (default: 0.1)",
+    )
+    p.add_argument(
+        "--max-seconds", type=positive, default=120.0, help="time limit of one goal (default: 120)"
+    )
+    _add_common(p, out_default="robot_out")
+    rsub = p.add_subparsers(dest="robot_command", metavar="ACTION", parser_class=Parser)
+    p.set_defaults(func=_lazy("robot"))
+    rp = rsub.add_parser("goto", help="drive to goal poses (or keyframe keys) in turn")
+    rp.add_argument("goals", nargs="+", metavar="X,Y,THETA", help="x_m,y_m,theta_rad or a key")
+    rp.set_defaults(func=_lazy("robot"))
+    rp = rsub.add_parser("route", help="drive through the map's nodes A, B, C in turn")
+    rp.add_argument("route", metavar="A,B,C", help="comma list of keyframe keys")
+    rp.set_defaults(func=_lazy("robot"))
     return parser
 
 
@@ -534,6 +610,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             args.command,
             getattr(args, "map_command", None),
             getattr(args, "team_command", None),
+            getattr(args, "robot_command", None),
         )
         if n
     )

@@ -28,7 +28,8 @@ gives (the robot's configured start for the first goal: the true start pose is t
 the run, and the job says so).
 
 A drive ends when the final sub-goal is reached, a leg times out, the controller refuses to
-move for ``refuse_patience_s``, or ``max_duration_s`` passes. :func:`navigate_goals` drives
+move for ``refuse_patience_s``, or ``max_duration_s`` passes; a source that holds its last
+command (:class:`Haltable`: the robot) is then told to stop. :func:`navigate_goals` drives
 to a list of goals in turn.
 """
 
@@ -38,7 +39,7 @@ import dataclasses
 import logging
 import math
 from collections.abc import Callable, Sequence
-from typing import Any, Protocol
+from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -107,6 +108,16 @@ class DrivenSource(Source, Protocol):
     @property
     def path_length_m(self) -> float:
         """True distance driven so far, metres (NaN when unknown)."""
+        ...
+
+
+@runtime_checkable
+class Haltable(Protocol):
+    """A source that must be told to stand still when a drive ends (a real robot keeps its
+    last command; the simulated one only moves when stepped)."""
+
+    def halt(self) -> None:
+        """Stop the motors now."""
         ...
 
 
@@ -277,6 +288,8 @@ def drive_route(
         recorders=[counters, *recorders],
         max_ticks=max_ticks,
     )
+    if isinstance(source, Haltable):
+        source.halt()
     ctl.finish(source.t_ns)
     for lg in ctl.legs:
         lg["fov_violations"] = counters.leg_violations.get(int(lg["serial"]), 0)

@@ -145,7 +145,7 @@ class RobotSource:
         self._prev = first
         self._t_ns = 0
         self._last_truth = None if truth is None else truth()
-        self._next_ns = self._clock() + self.period_ns
+        self._next_ns: int | None = None  # the first tick starts the pacing
         self._raw: RawReadings | None = None
         self._first = RawReadings(
             t_ns=0, wheel_angles_rl=first.angles_rl.copy(), image=None, truth_xyt=self._last_truth
@@ -165,8 +165,19 @@ class RobotSource:
         """Return the readings before the first tick (the recording's first odometry row)."""
         return self._first
 
+    def halt(self) -> None:
+        """Stop the motors (a drive ended); the next tick starts the pacing again.
+
+        Raises:
+            DeviceError: the robot did not acknowledge the stop.
+        """
+        self.driver.stop()
+        self._next_ns = None
+
     def _wait(self) -> None:
         now = self._clock()
+        if self._next_ns is None:
+            self._next_ns = now + self.period_ns
         if now < self._next_ns:
             time.sleep((self._next_ns - now) * 1e-9)
             self._next_ns += self.period_ns
