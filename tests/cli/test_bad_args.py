@@ -363,6 +363,93 @@ CASES: list[tuple[str, list[str], Setup, str]] = [
         _nothing,
         "invalid choice",
     ),
+    ("robot no port", ["robot", "--dry-run"], _nothing, "--port"),
+    (
+        "robot fault without the emulator",
+        ["robot", "--port", "/dev/ttyNOPE", "--fault", "drop@3", "--map", "m.vsfgmap", "goto", "1"],
+        _nothing,
+        "--port emulate",
+    ),
+    (
+        "robot unknown fault",
+        ["robot", "--port", "emulate", "--fault", "fire", "--map", "m.vsfgmap", "goto", "1"],
+        _nothing,
+        "kind must be one of",
+    ),
+    (
+        "robot bad fault count",
+        ["robot", "--port", "emulate", "--fault", "drop@x", "--map", "m.vsfgmap", "goto", "1"],
+        _nothing,
+        "KIND@N",
+    ),
+    (
+        "robot bad goal",
+        ["robot", "--port", "emulate", "--map", "m.vsfgmap", "goto", "1,2"],
+        _nothing,
+        "x_m,y_m,theta_rad",
+    ),
+    (
+        "robot bad route",
+        ["robot", "--port", "emulate", "--map", "m.vsfgmap", "route", "a,b"],
+        _nothing,
+        "keyframe keys",
+    ),
+    ("robot no map", ["robot", "--port", "emulate", "goto", "1,2,0"], _nothing, "--map"),
+    (
+        "robot missing map",
+        ["robot", "--port", "emulate", "--map", "none.vsfgmap", "goto", "1,2,0"],
+        _nothing,
+        "none.vsfgmap",
+    ),
+    (
+        "robot goal not in the map",
+        ["robot", "--port", "emulate", "--map", "m.vsfgmap", "goto", "999"],
+        _nothing,
+        "not in the map",
+    ),
+    ("robot no action", ["robot", "--port", "emulate"], _nothing, "goto"),
+    (
+        "robot dry run with an action",
+        ["robot", "--port", "emulate", "--dry-run", "goto", "1"],
+        _nothing,
+        "--dry-run",
+    ),
+    (
+        "robot nonexistent port",
+        ["robot", "--port", "/dev/ttyNOPE", "--camera", "0", "--dry-run"],
+        _nothing,
+        "/dev/ttyNOPE: cannot open the serial port",
+    ),
+    (
+        "robot sim camera on a real port",
+        ["robot", "--port", "/dev/ttyNOPE", "--dry-run"],
+        _nothing,
+        "--camera sim",
+    ),
+    (
+        "robot missing video",
+        ["robot", "--port", "emulate", "--camera", "none.avi", "--dry-run"],
+        _nothing,
+        "camera none.avi",
+    ),
+    (
+        "robot drive from a real camera",
+        ["robot", "--port", "emulate", "--camera", "0", "--map", "m.vsfgmap", "goto", "1"],
+        _nothing,
+        "re-identification",
+    ),
+    (
+        "robot unknown emulator dialect",
+        ["robot", "--port", "emulate:k4", "--dry-run"],
+        _nothing,
+        "k4",
+    ),
+    (
+        "robot bad rate",
+        ["robot", "--port", "emulate", "--rate", "0", "--dry-run"],
+        _nothing,
+        "positive",
+    ),
 ]
 
 

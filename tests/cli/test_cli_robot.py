@@ -1,0 +1,210 @@
+"""``vslam-fg robot``: the online loop on the emulated Koala, its faults, and its recording.
+
+Every drive runs the real driver on the emulator's pty, on the wall clock, with the simulated
+camera imaging the office from the emulator's true pose, localising in a saved oracle map
+of the office's first 30 s. Errors are scored against the emulator's true pose. Timings
+(latency) are reported by the command, not asserted here.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+import pytest
+
+from vslam_fg.cli.main import main
+from vslam_fg.io.dataset import read_dataset
+from vslam_fg.io.tum import read_tum
+from vslam_fg.jobs.replay import replay_job
+from vslam_fg.maps import MapSet, save_maps
+from vslam_fg.pipeline.navigation import nav_config
+from vslam_fg.pipeline.navparams import NavParams
+from vslam_fg.sim.oracle import oracle_maps
+from vslam_fg.sim.scenario import load_scenario
+
+#: final error against the emulator's truth: the navigate tolerances (controller 2 cm, 1 deg,
+#: plus estimation error; tests/pipeline/test_navigate.py)
+POS_TOL_M = 0.04
+HEAD_TOL_DEG = 2.0
+#: one control period of the office robot (100 Hz odometry), ms
+CONTROL_PERIOD_MS = 10.0
+#: the replayed heading goes through a TUM quaternion (rounding ~1e-16)
+HEADING_ROUND_TRIP_RAD = 1e-12
+#: a fault after this many requests (2 per tick: about 1 s into the drive)
+FAULT_AFTER = 200
+
+
+@pytest.fixture(scope="module")
+def office_map(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, MapSet]:
+    maps, _ = oracle_maps(load_scenario("office"), seed=0, max_seconds=30.0)
+    path = save_maps(tmp_path_factory.mktemp("robot") / "office.vsfgmap", maps)
+    return path, maps
+
+
+def _pose_text(maps: MapSet, key: int) -> str:
+    x, y, th = (float(v) for v in maps.topo.keyframe(key).pose_xyt)
+    return f"{x!r},{y!r},{th!r}"
+
+
+def _run(argv: list[str], capsys: pytest.CaptureFixture[str]) -> tuple[int, str, str]:
+    rc = main(argv)
+    cap = capsys.readouterr()
+    return rc, cap.out, cap.err
+
+
+def _replay_final(drive: Path, map_path: Path, out: Path) -> np.ndarray:
+    robot = load_scenario("office").robots[0]
+    p = NavParams()
+    cfg = nav_config(
+        robot, p, start_std_xy_m=p.start_std_xy_m, start_std_theta_rad=p.start_std_theta_rad
+    )
+    doc = replay_job(drive, ["isam2"], out, cfg, plots=False, map_in=map_path)
+    assert doc["localised_in_map"]
+    return read_tum(out / "isam2" / "robot0.tum").pose_xyt[-1]
+
+
+@pytest.fixture(scope="module")
+def goto_run(
+    office_map: tuple[Path, MapSet], tmp_path_factory: pytest.TempPathFactory
+) -> dict[str, Any]:
+    """One emulated ``robot goto`` to the office's keyframe 4 (1.2 m ahead)."""
+    path, maps = office_map
+    out = tmp_path_factory.mktemp("goto") / "run"
+    argv = ["robot", "--port", "emulate", "--camera", "sim", "--map", str(path)]
+    rc = main([*argv, "--out", str(out), "goto", _pose_text(maps, 4)])
+    assert rc == 0
+    doc: dict[str, Any] = json.loads((out / "robot.json").read_text())
+    return doc
+
+
+def test_goto_reaches_the_goal_scored_against_the_emulator(goto_run: dict[str, Any]) -> None:
+    doc = goto_run
+    g = doc["goals"][0]
+    assert g["status"] == "reached" and g["goal_key"] == 4
+    assert g["final_error_m"] < POS_TOL_M
+    assert g["final_heading_error_deg"] < HEAD_TOL_DEG
+    assert doc["scored_against"].startswith("the emulator's true pose")
+    assert "configured start pose" in doc["frame"]
+    assert doc["dialect"] == "koala2.5" and doc["firmware"] == "A-02"
+    # the drive ended with the motors stopped, and nothing was lost on the link
+    assert doc["emulator"]["last_speed_command"] == {"left": 0, "right": 0, "after_fault_ms": None}
+    assert doc["link"]["retries"] == 0 and doc["link"]["requests"] > 100
+    assert doc["latency"]["n"] == doc["images"] - 1 or doc["latency"]["n"] == doc["images"]
+    assert doc["latency"]["p95_ms"] is not None
+
+
+def test_recorded_drive_replays_to_the_live_estimate(
+    goto_run: dict[str, Any], office_map: tuple[Path, MapSet], tmp_path: Path
+) -> None:
+    """The recording of a live run, replayed offline in the same map, gives its estimate."""
+    doc = goto_run
+    drive = Path(doc["drive_dataset"])
+    ds = read_dataset(drive)
+    rd = ds.robots["robot0"]
+    assert rd.odometry.t_ns.shape[0] == doc["recorded_rows"]
+    assert rd.groundtruth is not None  # the emulator's truth, for scoring
+    final = _replay_final(drive, office_map[0], tmp_path / "rep")
+    live = np.asarray(doc["final_est_xyt"])
+    # the same arcs, the same observations, the same estimator: the same numbers
+    assert np.array_equal(final[:2], live[:2])
+    assert abs(final[2] - live[2]) < HEADING_ROUND_TRIP_RAD
+
+
+def test_route_through_two_nodes(
+    office_map: tuple[Path, MapSet], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    path, _ = office_map
+    argv = ["robot", "--port", "emulate:classic", "--map", str(path), "--out", str(tmp_path / "r")]
+    rc, out, _ = _run([*argv, "route", "2,5"], capsys)
+    assert rc == 0
+    doc = json.loads(out)
+    assert doc["dialect"] == "classic"
+    assert [g["goal_key"] for g in doc["goals"]] == [2, 5]
+    for g in doc["goals"]:
+        assert g["status"] == "reached"
+        assert g["final_error_m"] < POS_TOL_M
+        assert g["final_heading_error_deg"] < HEAD_TOL_DEG
+
+
+@pytest.mark.parametrize("kind", ["disconnect", "stall", "garble", "drop"])
+def test_fault_stops_the_robot_and_keeps_the_drive(
+    kind: str,
+    office_map: tuple[Path, MapSet],
+    tmp_path: Path,
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    path, _ = office_map
+    out = tmp_path / "run"
+    argv = ["robot", "--port", "emulate", "--map", str(path), "--out", str(out)]
+    rc, _, err = _run([*argv, "--fault", f"{kind}@{FAULT_AFTER}", "goto", "4"], capsys)
+    assert rc == 2
+    lines = err.strip().splitlines()
+    last = lines[-1]  # before it: the driver's warnings (logging)
+    assert last.startswith("vslam-fg robot goto: error: /dev/pts/")
+    assert "Traceback" not in err
+    doc = json.loads((out / "robot.json").read_text())
+    emu = doc["emulator"]
+    assert emu["fault_counts"][kind] >= 1
+    stop = emu["last_speed_command"]
+    if kind == "disconnect":
+        # a pulled cable: the driver cannot reach the robot to stop it (only a watchdog on the
+        # robot could); the error says so, and the robot's last command was a driving one
+        assert "not acknowledged" in last
+        assert not doc["fault"]["motors_stop_acknowledged"]
+        assert (stop["left"], stop["right"]) != (0, 0) and stop["after_fault_ms"] < 0
+    else:
+        # retries exhausted: the zero speeds reach the robot within one control period
+        assert "motors stopped" in last
+        assert doc["fault"]["motors_stop_acknowledged"]
+        assert (stop["left"], stop["right"]) == (0, 0)
+        assert 0 <= stop["after_fault_ms"] <= CONTROL_PERIOD_MS
+        assert doc["link"]["retries"] >= 2
+    # the drive up to the fault is a complete dataset, and it replays
+    drive = out / "drive"
+    assert f"in {drive}" in last
+    rd = read_dataset(drive).robots["robot0"]
+    assert rd.odometry.t_ns.shape[0] == doc["recorded_rows"] > 50
+    final = _replay_final(drive, path, tmp_path / "rep")
+    assert np.all(np.isfinite(final))
+    assert json.loads((out / "run.json").read_text())["status"] == "failed"
+
+
+@pytest.mark.parametrize(
+    ("port", "dialect", "firmware"),
+    [
+        ("emulate", "koala2.5", "A-02"),
+        ("emulate:classic", "classic", "5.2,5.0"),
+    ],
+)
+def test_dry_run_reports_the_dialect_and_firmware(
+    port: str, dialect: str, firmware: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    rc, out, _ = _run(["robot", "--port", port, "--dry-run", "--out", str(tmp_path / "o")], capsys)
+    assert rc == 0
+    doc = json.loads(out)
+    assert doc["port"]["dialect"] == doc["port"]["detected_dialect"] == dialect
+    assert doc["port"]["firmware"] == firmware
+    assert doc["camera"]["camera"] == "sim"
+    assert (doc["camera"]["width_px"], doc["camera"]["height_px"]) == (640, 480)
+    assert not (tmp_path / "o").exists()  # a dry run writes nothing
+
+
+def test_dry_run_probes_a_video_file(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    video = tmp_path / "cam.avi"
+    writer = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"MJPG"), 20.0, (160, 120))
+    for i in range(12):
+        frame = np.zeros((120, 160, 3), np.uint8)
+        frame[:, 10 * i] = 255
+        writer.write(frame)
+    writer.release()
+    rc, out, _ = _run(["robot", "--port", "emulate", "--camera", str(video), "--dry-run"], capsys)
+    assert rc == 0
+    cam = json.loads(out)["camera"]
+    assert (cam["width_px"], cam["height_px"]) == (160, 120)
+    assert cam["claimed_fps"] == pytest.approx(20.0)
+    assert cam["frames"] == 12  # the probe stops at the end of the file
+    assert cam["measured_fps"] > 0
