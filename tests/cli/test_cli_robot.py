@@ -9,6 +9,11 @@ of the office's first 30 s. Errors are scored against the emulator's true pose. 
 from __future__ import annotations
 
 import json
+import os
+import signal
+import subprocess
+import sys
+import time
 from pathlib import Path
 from typing import Any
 
@@ -208,3 +213,34 @@ def test_dry_run_probes_a_video_file(tmp_path: Path, capsys: pytest.CaptureFixtu
     assert cam["claimed_fps"] == pytest.approx(20.0)
     assert cam["frames"] == 12  # the probe stops at the end of the file
     assert cam["measured_fps"] > 0
+
+
+def test_sigint_stops_the_robot_and_keeps_the_drive(
+    office_map: tuple[Path, MapSet], tmp_path: Path
+) -> None:
+    """Ctrl-C in the middle of a drive: zero speeds, the drive written, exit 130."""
+    path, _ = office_map
+    out = tmp_path / "run"
+    cmd = [sys.executable, "-m", "vslam_fg.cli.main", "robot", "--port", "emulate"]
+    cmd += ["--map", str(path), "--out", str(out), "goto", "8"]
+    env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[2])}
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+    try:
+        deadline = time.monotonic() + 60.0
+        while not (out / "run.json").exists() and time.monotonic() < deadline:
+            time.sleep(0.05)
+        time.sleep(1.0)  # into the drive (about 9 s long)
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=60.0)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 130
+    assert err.strip().splitlines()[-1] == "vslam-fg robot goto: interrupted"
+    doc = json.loads((out / "robot.json").read_text())
+    assert doc["fault"]["error"] == "KeyboardInterrupt"
+    stop = doc["emulator"]["last_speed_command"]
+    assert (stop["left"], stop["right"]) == (0, 0)
+    assert json.loads((out / "run.json").read_text())["status"] == "interrupted"
+    rd = read_dataset(out / "drive").robots["robot0"]
+    assert rd.odometry.t_ns.shape[0] == doc["recorded_rows"] > 50

@@ -525,9 +525,9 @@ def _drive(
     if emu is not None:
         doc["emulator"] = _emulator_report(emu, fault_t_ns)
     if fault is not None:
-        what = str(fault).splitlines()[0] if str(fault) else type(fault).__name__
+        name = type(fault).__name__
         doc["fault"] = {
-            "error": f"{type(fault).__name__}: {what}",
+            "error": f"{name}: {str(fault).splitlines()[0]}" if str(fault) else name,
             "motors_stop_acknowledged": stopped,
         }
     write_json(run.file("robot.json"), doc)
