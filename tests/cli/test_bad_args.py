@@ -433,6 +433,12 @@ CASES: list[tuple[str, list[str], Setup, str]] = [
         "camera none.avi",
     ),
     (
+        "robot drive with no camera",
+        ["robot", "--port", "emulate", "--camera", "none", "--map", "m.vsfgmap", "goto", "1"],
+        _nothing,
+        "needs a camera",
+    ),
+    (
         "robot drive from a real camera",
         ["robot", "--port", "emulate", "--camera", "0", "--map", "m.vsfgmap", "goto", "1"],
         _nothing,

@@ -200,6 +200,13 @@ def test_dry_run_reports_the_dialect_and_firmware(
     assert not (tmp_path / "o").exists()  # a dry run writes nothing
 
 
+def test_dry_run_of_the_port_alone(capsys: pytest.CaptureFixture[str]) -> None:
+    rc, out, _ = _run(["robot", "--port", "emulate", "--camera", "none", "--dry-run"], capsys)
+    assert rc == 0
+    doc = json.loads(out)
+    assert doc["camera"] is None and doc["port"]["firmware"] == "A-02"
+
+
 def test_dry_run_probes_a_video_file(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     video = tmp_path / "cam.avi"
     writer = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"MJPG"), 20.0, (160, 120))

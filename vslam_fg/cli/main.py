@@ -523,8 +523,9 @@ def build_parser() -> argparse.ArgumentParser:
         "--camera",
         default="sim",
         metavar="SRC",
-        help="sim (with --port emulate), or an OpenCV source: a device index, a video file or "
-        "a URL (probed with --dry-run; driving from real images is not built)",
+        help="sim (with --port emulate), none (--dry-run of the port alone), or an OpenCV "
+        "source: a device index, a video file or a URL (probed with --dry-run; driving from "
+        "real images is not built)",
     )
     p.add_argument(
         "--dialect",

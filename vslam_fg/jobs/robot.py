@@ -12,11 +12,11 @@ Ports: a device path or a pyserial URL, or ``emulate`` / ``emulate:classic``: th
 emulator (:mod:`vslam_fg.hardware.emulator`) on a real pty in this process, on the wall
 clock, moved by the scenario robot's physics, with ``faults`` injected for tests and demos.
 
-Cameras: ``sim`` (only with the emulator) images the scenario's world from the emulator's
-true pose (:class:`vslam_fg.pipeline.robot_source.EmulatorCamera`). An OpenCV source (a
-device index, a video file, a URL) can be probed; driving from real images in a saved map
-needs re-identification of the map's landmarks in the image, which is not built, so it is
-refused.
+Cameras: ``none`` (``--dry-run`` of the port alone); ``sim`` (only with the emulator)
+images the scenario's world from the emulator's true pose
+(:class:`vslam_fg.pipeline.robot_source.EmulatorCamera`). An OpenCV source (a device index, a
+video file, a URL) can be probed; driving from real images in a saved map needs
+re-identification of the map's landmarks in the image, which is not built, so it is refused.
 
 Faults. The loop runs inside ``with driver:``: a :class:`~vslam_fg.errors.DeviceError`, any
 other exception or Ctrl-C leaves the block, which sends zero speeds (best effort: a robot
@@ -63,6 +63,7 @@ FloatArray = NDArray[np.float64]
 
 EMULATE = "emulate"
 SIM_CAMERA = "sim"
+NO_CAMERA = "none"
 
 REID_MISSING = (
     "navigating in a saved map from real images needs re-identification of the map's "
@@ -224,7 +225,9 @@ def robot_dry_run(
     finally:
         if emu is not None:
             emu.close()
-    if camera == SIM_CAMERA:
+    if camera == NO_CAMERA:
+        out["camera"] = None
+    elif camera == SIM_CAMERA:
         out["camera"] = {
             "camera": "sim",
             "what": "the simulated camera imaging the scenario's world from the emulator's "
@@ -316,6 +319,8 @@ def robot_goto_job(
     from vslam_fg.pipeline.navigation import navigate_goals
 
     _check_camera(port, camera)
+    if camera == NO_CAMERA:
+        raise ConfigError("--camera none: navigating in a map needs a camera")
     if camera != SIM_CAMERA:
         raise ConfigError(f"--camera {camera}: {REID_MISSING}")
     if faults and not port.emulated:
