@@ -36,6 +36,7 @@ def _register_sibling(name: str) -> None:
 
 
 _register_sibling("bad_inputs")
+_register_sibling("bag_samples")
 
 
 def mrclam_folder() -> Path:

@@ -1,0 +1,722 @@
+"""Importer of ROS 1 and ROS 2 bags (through ``rosbags``, no ROS install) as a vslam_fg dataset.
+
+A ROS 1 bag is one ``.bag`` file; a ROS 2 bag is a folder holding ``metadata.yaml`` and its
+SQLite (``.db3``) or MCAP (``.mcap``) storage. :func:`read_bag` reads one camera's images, its
+calibration and one odometry topic, writes the images as PNG files and returns a one-robot
+:class:`~vslam_fg.records.Dataset`; :func:`vslam_fg.jobs.import_bag.import_bag` writes it with
+:func:`~vslam_fg.io.dataset.write_dataset` (``vslam-fg import-bag``).
+
+Mapping onto the records (frames as in DESIGN.md):
+
+* **Times.** Each message's ``header.stamp`` (integer ns); a zero stamp (unset) is replaced
+  by the bag's receive time of that message, and the report counts such messages. A topic
+  whose stamps are out of order is sorted by stamp (stable), with a warning and a count in
+  the report. Two images at one stamp are refused; two odometry messages at one stamp are
+  dropped as one when they agree and refused when they differ.
+* **Images.** ``sensor_msgs/msg/Image`` in ``mono8``, ``bgr8``, ``rgb8``, ``8UC1`` or
+  ``8UC3`` (other encodings are refused), or ``sensor_msgs/msg/CompressedImage`` holding a
+  JPEG or a PNG. Each becomes a lossless PNG ``images/NNNNNN.png`` (gray stays gray, colour is
+  stored as colour; the tracker reads them as gray). A JPEG is stored as its decoded pixels.
+* **Calibration.** The first ``sensor_msgs/msg/CameraInfo`` gives ``fx = K[0]``,
+  ``fy = K[4]``, ``cx = K[2]``, ``cy = K[5]`` and the image size; without a CameraInfo topic,
+  the caller gives them (``--fx --fy --cx --cy``), the size coming from the first image. The
+  dataset's camera is a plain pinhole, with no place for distortion: when ``D`` is not all
+  zero (``plumb_bob`` or ``rational_polynomial``), **the images are undistorted** with
+  ``K`` and ``D`` (OpenCV), keeping ``K`` as the camera matrix, and the report and the
+  dataset's ``meta`` say so; other distortion models with a non-zero ``D`` are refused.
+* **Odometry.** ``nav_msgs/msg/Odometry``: the planar pose ``(x, y, yaw)`` of each message
+  (``yaw`` from the quaternion; roll and pitch are dropped and their largest value
+  reported), expressed in the frame of the *first* message (the dataset's world frame is the
+  robot's first odometry pose). Consecutive poses become arcs ``(ds, dtheta)`` (the lateral
+  part, which no unicycle arc explains, is dropped and its largest value reported), stored
+  as ``velocity`` samples ``(v, omega) = (ds, dtheta) / dt`` held until the next message
+  (the last sample is zero): integrating them gives back the message poses (to rounding)
+  when the robot moved along arcs. The twist fields are not used. Or
+  ``sensor_msgs/msg/JointState``: the positions (rad) of the named left and right wheel
+  joints, stored as ``wheel_angles`` (which need the wheel radius and the axle length).
+* **Not written.** No groundtruth (a bag has none), no features (the replay's image front end
+  tracks the images), no landmarks.
+
+Every problem is one :class:`~vslam_fg.errors.FormatError` line naming the bag (and the topic,
+and the message index counted from 0 in the bag's order, where there is one): a missing topic,
+a topic of another message type, an empty bag or topic, a corrupt or truncated bag, NaN or
+infinite values, an unsupported encoding or distortion model, images of different sizes.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import os
+import struct
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from vslam_fg.errors import ConfigError, FormatError
+from vslam_fg.files import atomic_write_bytes
+from vslam_fg.geometry import se2
+from vslam_fg.geometry.camera import CameraMount, PinholeCamera
+from vslam_fg.io.dataset_format import NAME_RE, RESERVED_NAMES
+from vslam_fg.models.unicycle import WheelParams
+from vslam_fg.perception.geometry_check import arc_from_increment
+from vslam_fg.records import (
+    Dataset,
+    ImageIndex,
+    OdometryStream,
+    RobotCalibration,
+    RobotData,
+)
+
+FloatArray = NDArray[np.float64]
+IntArray = NDArray[np.int64]
+U8Array = NDArray[np.uint8]
+
+log = logging.getLogger(__name__)
+
+IMAGE_TYPES = ("sensor_msgs/msg/Image", "sensor_msgs/msg/CompressedImage")
+CAMERA_INFO_TYPE = "sensor_msgs/msg/CameraInfo"
+ODOMETRY_TYPES = ("nav_msgs/msg/Odometry", "sensor_msgs/msg/JointState")
+#: raw encodings accepted, and their channel count
+RAW_ENCODINGS = {"mono8": 1, "8UC1": 1, "bgr8": 3, "8UC3": 3, "rgb8": 3}
+#: the distortion models the importer can undo (OpenCV's radial-tangential model)
+UNDISTORT_MODELS = ("plumb_bob", "rational_polynomial")
+#: nominal wheels for Odometry topics (velocity odometry does not use them)
+NOMINAL_WHEELS = WheelParams(wheel_radius_m=0.05, axle_length_m=0.3)
+#: a quaternion whose norm is below this is no rotation
+MIN_QUATERNION_NORM = 1e-6
+
+
+@dataclass(frozen=True, kw_only=True)
+class BagTopics:
+    """The topics of a bag to import.
+
+    Attributes:
+        image: ``sensor_msgs/msg/Image`` or ``sensor_msgs/msg/CompressedImage`` topic.
+        odometry: ``nav_msgs/msg/Odometry`` or ``sensor_msgs/msg/JointState`` topic.
+        camera_info: ``sensor_msgs/msg/CameraInfo`` topic (None: intrinsics given instead).
+    """
+
+    image: str
+    odometry: str
+    camera_info: str | None = None
+
+
+@dataclass(frozen=True, kw_only=True)
+class BagImportParams:
+    """What the bag does not say.
+
+    Attributes:
+        robot: robot name of the dataset (its folder name).
+        intrinsics: ``(fx, fy, cx, cy)`` in pixels, when there is no CameraInfo topic.
+        left_joint: name of the left wheel joint (JointState odometry).
+        right_joint: name of the right wheel joint (JointState odometry).
+        wheels: wheel radius and axle length (required for JointState odometry; default:
+            :data:`NOMINAL_WHEELS`, unused by the velocity odometry of Odometry topics).
+        mount: where the camera sits on the robot.
+        min_depth_m: the camera's closest useful depth.
+        max_depth_m: the camera's farthest useful depth.
+        max_seconds: import only the messages received in the first S seconds of the bag
+            (bag receive time, from the bag's first message); None: all.
+    """
+
+    robot: str = "robot"
+    intrinsics: tuple[float, float, float, float] | None = None
+    left_joint: str | None = None
+    right_joint: str | None = None
+    wheels: WheelParams | None = None
+    mount: CameraMount = field(default_factory=CameraMount)
+    min_depth_m: float = 0.1
+    max_depth_m: float = 12.0
+    max_seconds: float | None = None
+
+
+@dataclass(frozen=True, kw_only=True)
+class BagImport:
+    """What :func:`read_bag` read.
+
+    Attributes:
+        dataset: the one-robot dataset (its images under ``image_root/<robot>/``).
+        report: a JSON-able account of what was read, chosen and dropped.
+    """
+
+    dataset: Dataset
+    report: dict[str, Any]
+
+
+def _rosbags_errors() -> tuple[type[BaseException], ...]:
+    from rosbags.highlevel import AnyReaderError
+    from rosbags.rosbag1 import ReaderError as Reader1Error
+    from rosbags.rosbag2 import ReaderError as Reader2Error
+    from rosbags.serde import SerdeError
+    from rosbags.typesys import TypesysError
+
+    # the readers' own errors, and what a damaged record makes their parsers raise
+    return (
+        AnyReaderError,
+        Reader1Error,
+        Reader2Error,
+        SerdeError,
+        TypesysError,
+        struct.error,
+        KeyError,
+        IndexError,
+        ValueError,
+        UnicodeDecodeError,
+        EOFError,
+    )
+
+
+@contextmanager
+def _damaged(bag: Path, what: str) -> Iterator[None]:
+    """Turn the reader's errors inside the block into one FormatError line naming the bag."""
+    try:
+        yield
+    except FormatError:
+        raise
+    except _rosbags_errors() as exc:
+        text = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        raise FormatError(
+            bag, f"{what}: cannot read the bag (corrupt or truncated?): {text[:160]}"
+        ) from None
+
+
+def _open_reader(bag: Path) -> Any:
+    """Return an (unopened) ``AnyReader`` of a ROS 1 bag file or a ROS 2 bag folder."""
+    from rosbags.highlevel import AnyReader
+    from rosbags.typesys import Stores, get_typestore
+
+    if not os.path.lexists(bag):
+        raise FormatError(bag, "no such file or folder (expected a ROS 1 .bag or a ROS 2 bag)")
+    if bag.is_dir():
+        if not (bag / "metadata.yaml").is_file():
+            raise FormatError(
+                bag, "not a ROS 2 bag: the folder has no metadata.yaml (a ROS 1 bag is a file)"
+            )
+    elif bag.is_file():
+        if bag.suffix != ".bag":
+            raise FormatError(
+                bag,
+                "expected a ROS 1 bag file named *.bag, or a ROS 2 bag folder "
+                "(metadata.yaml with .db3 or .mcap storage)",
+            )
+    else:
+        raise FormatError(bag, "expected a ROS 1 .bag file or a ROS 2 bag folder")
+    with _damaged(bag, "opening"):
+        # the default type store serves ROS 2 bags that embed no message definitions
+        return AnyReader([bag], default_typestore=get_typestore(Stores.ROS2_HUMBLE))
+
+
+def _finite(bag: Path, topic: str, index: int, **values: float) -> None:
+    for name, v in values.items():
+        if not math.isfinite(v):
+            raise FormatError(
+                bag, f"topic {topic}: message {index}: {name} is {v} (expected a finite number)"
+            )
+
+
+def _stamp_ns(msg: Any, bag_t_ns: int) -> tuple[int, bool]:
+    """Return the message's header stamp in ns, or the bag time when it is zero (and True)."""
+    stamp = msg.header.stamp
+    t = int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
+    if t == 0:
+        return int(bag_t_ns), True
+    return t, False
+
+
+def yaw_from_quaternion(x: float, y: float, z: float, w: float) -> tuple[float, float]:
+    """Return the yaw (about z) of a unit quaternion and its tilt (rad, off vertical z)."""
+    n = math.sqrt(x * x + y * y + z * z + w * w)
+    x, y, z, w = x / n, y / n, z / n, w / n
+    yaw = math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+    # the body z axis in the world: its angle to the world z axis
+    zz = 1.0 - 2.0 * (x * x + y * y)
+    return yaw, math.acos(max(-1.0, min(1.0, zz)))
+
+
+def _raw_pixels(bag: Path, topic: str, index: int, msg: Any) -> U8Array:
+    enc = str(msg.encoding)
+    if enc not in RAW_ENCODINGS:
+        raise FormatError(
+            bag,
+            f"topic {topic}: message {index}: image encoding {enc!r} is not supported "
+            f"(supported: {', '.join(RAW_ENCODINGS)})",
+        )
+    ch = RAW_ENCODINGS[enc]
+    h, w, step = int(msg.height), int(msg.width), int(msg.step)
+    data = np.asarray(msg.data, dtype=np.uint8).reshape(-1)
+    if h <= 0 or w <= 0 or step < w * ch or data.size < step * h:
+        raise FormatError(
+            bag,
+            f"topic {topic}: message {index}: {w}x{h} {enc} image with step {step} holds "
+            f"{data.size} bytes (expected step >= {w * ch} and {step * h} bytes)",
+        )
+    rows = data[: step * h].reshape(h, step)[:, : w * ch]
+    img = rows.reshape(h, w) if ch == 1 else rows.reshape(h, w, 3)
+    if enc == "rgb8":
+        img = img[:, :, ::-1]
+    return np.ascontiguousarray(img)
+
+
+def _compressed_pixels(bag: Path, topic: str, index: int, msg: Any) -> U8Array:
+    from vslam_fg.perception.images import decode_image
+
+    fmt = str(msg.format).lower()
+    if not any(k in fmt for k in ("jpeg", "jpg", "png")):
+        raise FormatError(
+            bag,
+            f"topic {topic}: message {index}: compressed format {str(msg.format)!r} is not "
+            "supported (expected jpeg or png)",
+        )
+    img = decode_image(bytes(np.asarray(msg.data, dtype=np.uint8).tobytes()))
+    if img is None:
+        raise FormatError(
+            bag,
+            f"topic {topic}: message {index}: the {fmt.split(';')[-1].strip()} data is not "
+            "a decodable 8-bit gray or colour image",
+        )
+    return img
+
+
+@dataclass(frozen=True, kw_only=True)
+class _CameraInfo:
+    k: FloatArray
+    dist: FloatArray
+    model: str
+    width_px: int
+    height_px: int
+
+
+def _read_camera_info(bag: Path, reader: Any, topic: str, connections: list[Any]) -> _CameraInfo:
+    with _damaged(bag, f"topic {topic}"):
+        for index, (con, _t, raw) in enumerate(reader.messages(connections=connections)):
+            msg = reader.deserialize(raw, con.msgtype)
+            # ROS 2 names the fields k and d, ROS 1 K and D
+            k = np.asarray(getattr(msg, "k", None) if hasattr(msg, "k") else msg.K, np.float64)
+            dist = np.asarray(getattr(msg, "d", None) if hasattr(msg, "d") else msg.D, np.float64)
+            k, dist = k.reshape(-1), dist.reshape(-1)
+            if k.size != 9:
+                raise FormatError(bag, f"topic {topic}: message {index}: K has {k.size} values")
+            for j, v in enumerate(k):
+                _finite(bag, topic, index, **{f"K[{j}]": float(v)})
+            for j, v in enumerate(dist):
+                _finite(bag, topic, index, **{f"D[{j}]": float(v)})
+            return _CameraInfo(
+                k=k.reshape(3, 3),
+                dist=dist,
+                model=str(msg.distortion_model),
+                width_px=int(msg.width),
+                height_px=int(msg.height),
+            )
+    raise FormatError(bag, f"topic {topic}: no messages")
+
+
+def _order(bag: Path, topic: str, t_ns: IntArray, report: dict[str, Any]) -> IntArray:
+    """Return the stable sort order of a topic's stamps; warn and count when it is not 0..N-1."""
+    back = int(np.count_nonzero(np.diff(t_ns) < 0)) if t_ns.size > 1 else 0
+    if back:
+        log.warning(
+            "%s: topic %s: %d messages are out of order by header stamp; sorted by stamp",
+            bag,
+            topic,
+            back,
+        )
+        report.setdefault("sorted_topics", {})[topic] = back
+    return np.argsort(t_ns, kind="stable").astype(np.int64)
+
+
+def _odometry_values(
+    bag: Path,
+    topic: str,
+    t_ns: IntArray,
+    index: IntArray,
+    values: FloatArray,
+    report: dict[str, Any],
+) -> tuple[IntArray, FloatArray, IntArray]:
+    """Sort odometry samples by time, drop identical repeats, refuse conflicting ones."""
+    order = _order(bag, topic, t_ns, report)
+    t, idx, vals = t_ns[order], index[order], values[order]
+    if t.size > 1:
+        same = np.flatnonzero(np.diff(t) == 0)
+        conflict = [int(i) for i in same if not np.array_equal(vals[i], vals[i + 1])]
+        if conflict:
+            i = conflict[0]
+            raise FormatError(
+                bag,
+                f"topic {topic}: messages {int(idx[i])} and {int(idx[i + 1])} have the same "
+                f"stamp {int(t[i])} ns and different values (odometry holds one sample per "
+                "time)",
+            )
+        if same.size:
+            log.warning("%s: topic %s: dropped %d repeated messages", bag, topic, same.size)
+            report.setdefault("dropped_repeats", {})[topic] = int(same.size)
+            keep = np.ones(t.size, dtype=bool)
+            keep[same + 1] = False
+            t, idx, vals = t[keep], idx[keep], vals[keep]
+    if t.size < 2:
+        raise FormatError(
+            bag, f"topic {topic}: {t.size} message(s) in the import window (odometry needs 2)"
+        )
+    return t, vals, idx
+
+
+def velocity_from_poses(t_ns: IntArray, pose_xyt: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """Velocity samples whose held integration passes through the poses (where arcs can).
+
+    Args:
+        t_ns: (N,) strictly increasing times.
+        pose_xyt: (N, 3) planar poses.
+
+    Returns:
+        (N, 2) ``(v_mps, omega_radps)`` held from each time to the next (the last is zero),
+        and (N-1,) the lateral offsets (m) no arc explains, dropped.
+    """
+    ds, dth, lateral = arc_from_increment(se2.between(pose_xyt[:-1], pose_xyt[1:]))
+    dt = np.diff(t_ns).astype(np.float64) * 1e-9
+    vw = np.column_stack([ds / dt, dth / dt])
+    return np.concatenate([vw, np.zeros((1, 2))]), lateral
+
+
+def read_bag(
+    bag: str | os.PathLike[str],
+    topics: BagTopics,
+    image_root: str | os.PathLike[str],
+    params: BagImportParams | None = None,
+) -> BagImport:
+    """Read a ROS 1 or ROS 2 bag as a one-robot dataset (see the module docs).
+
+    Args:
+        bag: a ROS 1 ``.bag`` file or a ROS 2 bag folder.
+        topics: the image, odometry and (optional) camera-info topics.
+        image_root: the images are written as ``image_root/<robot>/images/NNNNNN.png``
+            (through the atomic writer); pass the same folder to ``write_dataset``.
+        params: what the bag does not say (default :class:`BagImportParams`).
+
+    Returns:
+        The dataset and the report.
+
+    Raises:
+        FormatError: one line naming the bag (and the topic, and the message) for a missing
+            topic, another message type, an empty bag or topic, a damaged bag, NaN or inf, an
+            unsupported encoding or distortion, images of different sizes.
+        ConfigError: parameters that contradict the bag (intrinsics given twice or not at
+            all, JointState odometry without joint names or wheels).
+    """
+    p = params if params is not None else BagImportParams()
+    path = Path(bag)
+    if not NAME_RE.match(p.robot) or p.robot in RESERVED_NAMES:
+        raise ConfigError(
+            f"robot name {p.robot!r}: expected a folder name matching {NAME_RE.pattern}"
+        )
+    if (topics.camera_info is None) == (p.intrinsics is None):
+        raise ConfigError(
+            "give the camera intrinsics either as a CameraInfo topic (--camera-info-topic) "
+            "or as --fx --fy --cx --cy, not both and not neither"
+        )
+    reader = _open_reader(path)
+    with _damaged(path, "opening"):
+        reader.open()
+    try:
+        return _read_open(path, reader, topics, Path(image_root), p)
+    finally:
+        with _damaged(path, "closing"):
+            reader.close()
+
+
+def _connections(bag: Path, reader: Any, topic: str, allowed: tuple[str, ...]) -> list[Any]:
+    if reader.message_count == 0:
+        raise FormatError(bag, f"the bag is empty (no messages; asked for topic {topic})")
+    cons = [c for c in reader.connections if c.topic == topic]
+    if not cons:
+        have = sorted({c.topic for c in reader.connections})
+        shown = ", ".join(have[:8]) + (f" and {len(have) - 8} more" if len(have) > 8 else "")
+        raise FormatError(bag, f"no topic {topic} in the bag (it has {shown})")
+    types = sorted({c.msgtype for c in cons})
+    bad = [t for t in types if t not in allowed]
+    if bad:
+        raise FormatError(
+            bag, f"topic {topic} holds {', '.join(bad)}; expected {' or '.join(allowed)}"
+        )
+    if len(types) > 1:
+        raise FormatError(bag, f"topic {topic} mixes message types {', '.join(types)}")
+    if sum(int(c.msgcount) for c in cons) == 0:
+        raise FormatError(bag, f"topic {topic}: no messages")
+    return cons
+
+
+def _read_open(
+    bag: Path, reader: Any, topics: BagTopics, image_root: Path, p: BagImportParams
+) -> BagImport:
+    from vslam_fg.perception.images import encode_png, undistort
+
+    img_cons = _connections(bag, reader, topics.image, IMAGE_TYPES)
+    odo_cons = _connections(bag, reader, topics.odometry, ODOMETRY_TYPES)
+    odo_type = str(odo_cons[0].msgtype)
+    joints = odo_type == "sensor_msgs/msg/JointState"
+    if joints and (p.left_joint is None or p.right_joint is None):
+        raise ConfigError(
+            f"topic {topics.odometry} is JointState: name the wheel joints with --left-joint "
+            "and --right-joint"
+        )
+    if joints and p.wheels is None:
+        raise ConfigError(
+            f"topic {topics.odometry} is JointState: wheel angles need --wheel-radius and "
+            "--axle-length"
+        )
+    info: _CameraInfo | None = None
+    if topics.camera_info is not None:
+        cons = _connections(bag, reader, topics.camera_info, (CAMERA_INFO_TYPE,))
+        info = _read_camera_info(bag, reader, topics.camera_info, cons)
+    dist_nonzero = info is not None and bool(np.any(info.dist != 0.0))
+    if info is not None and dist_nonzero and info.model not in UNDISTORT_MODELS:
+        raise FormatError(
+            bag,
+            f"topic {topics.camera_info}: distortion model {info.model!r} with non-zero D is "
+            f"not supported (the importer undistorts {' and '.join(UNDISTORT_MODELS)})",
+        )
+
+    stop = None
+    if p.max_seconds is not None:
+        stop = int(reader.start_time) + round(p.max_seconds * 1e9)
+    report: dict[str, Any] = {}
+    img_dir = image_root / p.robot / "images"
+    img_t: list[int] = []
+    img_rel: list[str] = []
+    img_index: list[int] = []
+    img_shape: tuple[int, ...] | None = None
+    odo_t: list[int] = []
+    odo_index: list[int] = []
+    odo_vals: list[tuple[float, float, float]] = []
+    bag_time = {topics.image: 0, topics.odometry: 0}
+    counters = {topics.image: 0, topics.odometry: 0}
+    tilt_max = 0.0
+    encodings: set[str] = set()
+    with _damaged(bag, f"topics {topics.image}, {topics.odometry}"):
+        for con, t_bag, raw in reader.messages(connections=img_cons + odo_cons, stop=stop):
+            topic = str(con.topic)
+            index = counters[topic]
+            counters[topic] += 1
+            msg = reader.deserialize(raw, con.msgtype)
+            t, fallback = _stamp_ns(msg, int(t_bag))
+            bag_time[topic] += int(fallback)
+            if topic == topics.image:
+                if con.msgtype == "sensor_msgs/msg/Image":
+                    img = _raw_pixels(bag, topic, index, msg)
+                    encodings.add(str(msg.encoding))
+                else:
+                    img = _compressed_pixels(bag, topic, index, msg)
+                    encodings.add(str(msg.format))
+                if img_shape is None:
+                    img_shape = img.shape
+                elif img.shape != img_shape:
+                    raise FormatError(
+                        bag,
+                        f"topic {topic}: message {index}: image of shape {img.shape}, the first "
+                        f"was {img_shape} (one camera has one image size)",
+                    )
+                if info is not None and dist_nonzero:
+                    img = undistort(img, info.k, info.dist)
+                rel = f"images/{len(img_rel):06d}.png"
+                atomic_write_bytes(img_dir / f"{len(img_rel):06d}.png", encode_png(img))
+                img_t.append(t)
+                img_rel.append(rel)
+                img_index.append(index)
+            elif joints:
+                names = [str(n) for n in msg.name]
+                pos = np.asarray(msg.position, dtype=np.float64).reshape(-1)
+                vals: list[float] = []
+                for joint in (p.right_joint, p.left_joint):
+                    if joint not in names:
+                        raise FormatError(
+                            bag,
+                            f"topic {topic}: message {index}: no joint {joint!r} (it has "
+                            f"{', '.join(names[:8]) or 'none'})",
+                        )
+                    j = names.index(joint)
+                    if j >= pos.size:
+                        raise FormatError(
+                            bag, f"topic {topic}: message {index}: joint {joint!r} has no position"
+                        )
+                    vals.append(float(pos[j]))
+                _finite(bag, topic, index, right=vals[0], left=vals[1])
+                odo_t.append(t)
+                odo_index.append(index)
+                odo_vals.append((vals[0], vals[1], 0.0))
+            else:
+                pose = msg.pose.pose
+                pos3, q = pose.position, pose.orientation
+                _finite(
+                    bag,
+                    topic,
+                    index,
+                    **{
+                        "pose.position.x": float(pos3.x),
+                        "pose.position.y": float(pos3.y),
+                        "pose.orientation.x": float(q.x),
+                        "pose.orientation.y": float(q.y),
+                        "pose.orientation.z": float(q.z),
+                        "pose.orientation.w": float(q.w),
+                    },
+                )
+                qn = math.sqrt(
+                    float(q.x) ** 2 + float(q.y) ** 2 + float(q.z) ** 2 + float(q.w) ** 2
+                )
+                if qn < MIN_QUATERNION_NORM:
+                    raise FormatError(
+                        bag,
+                        f"topic {topic}: message {index}: the orientation quaternion is zero "
+                        "(no rotation)",
+                    )
+                yaw, tilt = yaw_from_quaternion(float(q.x), float(q.y), float(q.z), float(q.w))
+                tilt_max = max(tilt_max, tilt)
+                odo_t.append(t)
+                odo_index.append(index)
+                odo_vals.append((float(pos3.x), float(pos3.y), yaw))
+    if not img_t:
+        raise FormatError(bag, f"topic {topics.image}: no messages in the import window")
+    if not odo_t:
+        raise FormatError(bag, f"topic {topics.odometry}: no messages in the import window")
+
+    # images: sorted by stamp, one per time
+    it = np.asarray(img_t, dtype=np.int64)
+    order = _order(bag, topics.image, it, report)
+    it = it[order]
+    rel_sorted = tuple(img_rel[int(i)] for i in order)
+    if it.size > 1 and np.any(np.diff(it) == 0):
+        i = int(np.flatnonzero(np.diff(it) == 0)[0])
+        raise FormatError(
+            bag,
+            f"topic {topics.image}: messages {img_index[int(order[i])]} and "
+            f"{img_index[int(order[i + 1])]} have the same stamp {int(it[i])} ns (one image "
+            "per time)",
+        )
+
+    # odometry
+    ot, ovals, _oidx = _odometry_values(
+        bag,
+        topics.odometry,
+        np.asarray(odo_t, dtype=np.int64),
+        np.asarray(odo_index, dtype=np.int64),
+        np.asarray(odo_vals, dtype=np.float64).reshape(-1, 3),
+        report,
+    )
+    meta: dict[str, str] = {
+        "source": "ROS bag",
+        "bag": str(bag),
+        "image_topic": topics.image,
+        "odometry_topic": topics.odometry,
+        "times": "header stamps (the bag's receive time where a stamp is zero)",
+    }
+    if joints:
+        odometry = OdometryStream(t_ns=ot, kind="wheel_angles", values=ovals[:, :2].copy())
+        assert p.wheels is not None
+        wheels = p.wheels
+        meta["odometry"] = (
+            f"JointState positions of {p.right_joint} (right) and {p.left_joint} (left), rad"
+        )
+        report["odometry"] = {"kind": "wheel_angles", "messages": int(ot.size)}
+    else:
+        start = [float(v) for v in ovals[0]]
+        pose = se2.between(np.broadcast_to(np.asarray(start), ovals.shape), ovals)
+        values, lateral = velocity_from_poses(ot, pose)
+        odometry = OdometryStream(t_ns=ot, kind="velocity", values=values)
+        wheels = p.wheels if p.wheels is not None else NOMINAL_WHEELS
+        lat = float(np.abs(lateral).max()) if lateral.size else 0.0
+        meta["odometry"] = (
+            "Odometry poses in the frame of the first one, differenced into arcs, as velocity "
+            "samples (v, omega) held until the next message; the lateral motion is dropped "
+            f"(largest {lat:.3g} m per message); roll and pitch dropped (largest tilt "
+            f"{math.degrees(tilt_max):.3g} deg)"
+        )
+        meta["odometry_start"] = (
+            f"the first Odometry pose (x, y, yaw) = ({start[0]!r}, {start[1]!r}, {start[2]!r}) "
+            "in the bag's odometry frame is this dataset's origin"
+        )
+        report["odometry"] = {
+            "kind": "velocity",
+            "messages": int(ot.size),
+            "largest_lateral_m": lat,
+            "largest_tilt_deg": math.degrees(tilt_max),
+            "first_pose_xyt": start,
+        }
+
+    assert img_shape is not None
+    h, w = int(img_shape[0]), int(img_shape[1])
+    if info is not None:
+        if (info.width_px, info.height_px) not in ((0, 0), (w, h)):
+            raise FormatError(
+                bag,
+                f"topic {topics.camera_info}: CameraInfo says {info.width_px}x{info.height_px}, "
+                f"the images on {topics.image} are {w}x{h}",
+            )
+        fx, fy, cx, cy = (float(info.k[0, 0]), float(info.k[1, 1]), info.k[0, 2], info.k[1, 2])
+        meta["camera"] = f"CameraInfo on {topics.camera_info} (K; image size {w}x{h})"
+    else:
+        assert p.intrinsics is not None
+        fx, fy, cx, cy = p.intrinsics
+        meta["camera"] = f"given intrinsics (no CameraInfo); image size {w}x{h} from the images"
+    try:
+        camera = PinholeCamera(
+            fx_px=float(fx),
+            fy_px=float(fy),
+            cx_px=float(cx),
+            cy_px=float(cy),
+            width_px=w,
+            height_px=h,
+            min_depth_m=p.min_depth_m,
+            max_depth_m=p.max_depth_m,
+        )
+    except ConfigError as exc:
+        where = f"topic {topics.camera_info}: " if topics.camera_info else ""
+        raise FormatError(bag, f"{where}impossible intrinsics: {exc}") from None
+    if dist_nonzero:
+        assert info is not None
+        meta["undistorted"] = (
+            f"the images were undistorted with CameraInfo's {info.model} D = "
+            f"{[float(v) for v in info.dist]} (OpenCV), keeping K as the camera matrix"
+        )
+    meta["mount"] = (
+        f"camera {p.mount.forward_m} m ahead of the axle, {p.mount.height_m} m above the floor "
+        "(given, not read from the bag)"
+    )
+    meta["wheels"] = f"R={wheels.wheel_radius_m} m, L={wheels.axle_length_m} m" + (
+        " (given)" if p.wheels is not None else " (nominal; unused by velocity odometry)"
+    )
+    robot = RobotData(
+        name=p.robot,
+        calibration=RobotCalibration(camera=camera, mount=p.mount, wheels=wheels),
+        odometry=odometry,
+        images=ImageIndex(t_ns=it, relpath=rel_sorted),
+    )
+    report.update(
+        {
+            "bag": str(bag),
+            "images": {
+                "messages": int(it.size),
+                "type": str(img_cons[0].msgtype),
+                "encodings": sorted(encodings),
+                "size_px": [w, h],
+                "undistorted": dist_nonzero,
+            },
+            "camera": {
+                "fx_px": camera.fx_px,
+                "fy_px": camera.fy_px,
+                "cx_px": camera.cx_px,
+                "cy_px": camera.cy_px,
+                "from": "camera_info" if info is not None else "arguments",
+            },
+            "stamps_from_bag_time": {k: int(v) for k, v in bag_time.items() if v},
+            "span_s": float(max(it[-1], ot[-1]) - min(it[0], ot[0])) * 1e-9,
+        }
+    )
+    report["odometry"]["type"] = odo_type
+    name = bag.name[: -len(".bag")] if bag.name.endswith(".bag") else bag.name
+    log.info("read bag %s: %d images, %d odometry samples", bag, it.size, ot.size)
+    return BagImport(
+        dataset=Dataset(name=name or "bag", robots={p.robot: robot}, meta=meta), report=report
+    )
