@@ -53,3 +53,9 @@ def test_gtsam_stays_behind_estimation() -> None:
         ]
     )
     assert "gtsam" not in loaded
+
+
+def test_rosbags_and_cv2_load_only_when_a_bag_is_read() -> None:
+    loaded = _loaded_after(["vslam_fg.io.rosbag", "vslam_fg.jobs.import_bag", "vslam_fg.cli.main"])
+    assert "rosbags" not in loaded
+    assert "cv2" not in loaded

@@ -14,6 +14,7 @@ import os
 import shutil
 from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -62,6 +63,26 @@ def _both(*setups: Setup) -> Setup:
             setup(root)
 
     return make
+
+
+def _bag(name: str, *, truncate: bool = False, **kw: Any) -> Setup:
+    """Write a sample ROS 1 bag (``tests/io/bag_samples.py``), cut to 2/3 with ``truncate``."""
+
+    def make(root: Path) -> None:
+        from bag_samples import write_sample_bag
+
+        write_sample_bag(root / name, fmt="ros1", n_images=3, **kw)
+        if truncate:
+            raw = (root / name).read_bytes()
+            (root / name).write_bytes(raw[: len(raw) * 2 // 3])
+
+    return make
+
+
+#: the topics of the sample bags
+BAG_TOPICS = ["--image-topic", "/camera/image_raw", "--odom-topic", "/odom"]
+BAG_INFO = ["--camera-info-topic", "/camera/camera_info"]
+BAG_JOINTS = ["--odom-topic", "/joint_states"]
 
 
 def _bad_thumbnail_map(root: Path) -> None:
@@ -462,6 +483,92 @@ CASES: list[tuple[str, list[str], Setup, str]] = [
         "--goal",
     ),
     (
+        "import-bag missing topic",
+        ["import-bag", "s.bag", "--image-topic", "/nope", "--odom-topic", "/odom", *BAG_INFO],
+        _bag("s.bag"),
+        "no topic /nope in the bag",
+    ),
+    (
+        "import-bag missing odometry topic",
+        [
+            "import-bag",
+            "s.bag",
+            "--image-topic",
+            "/camera/image_raw",
+            "--odom-topic",
+            "/o",
+            *BAG_INFO,
+        ],
+        _bag("s.bag"),
+        "no topic /o in the bag",
+    ),
+    (
+        "import-bag truncated bag",
+        ["import-bag", "t.bag", *BAG_TOPICS, *BAG_INFO],
+        _bag("t.bag", truncate=True),
+        "corrupt or truncated",
+    ),
+    (
+        "import-bag missing bag",
+        ["import-bag", "no.bag", *BAG_TOPICS, *BAG_INFO],
+        _nothing,
+        "no.bag",
+    ),
+    (
+        "import-bag not a bag",
+        ["import-bag", "afile", *BAG_TOPICS, *BAG_INFO],
+        _file("afile"),
+        "*.bag",
+    ),
+    (
+        "import-bag image topic of odometry",
+        ["import-bag", "s.bag", "--image-topic", "/odom", "--odom-topic", "/odom", *BAG_INFO],
+        _bag("s.bag"),
+        "holds nav_msgs/msg/Odometry",
+    ),
+    (
+        "import-bag nan odometry",
+        ["import-bag", "s.bag", *BAG_TOPICS, *BAG_INFO],
+        _bag("s.bag", nan_odometry_at=5),
+        "topic /odom: message 5: pose.position.x is nan",
+    ),
+    (
+        "import-bag no intrinsics",
+        ["import-bag", "s.bag", *BAG_TOPICS],
+        _bag("s.bag"),
+        "--camera-info-topic",
+    ),
+    (
+        "import-bag three of four intrinsics",
+        ["import-bag", "s.bag", *BAG_TOPICS, "--fx", "300", "--fy", "300", "--cx", "80"],
+        _bag("s.bag"),
+        "all four",
+    ),
+    (
+        "import-bag joints without names",
+        ["import-bag", "s.bag", "--image-topic", "/camera/image_raw", *BAG_JOINTS, *BAG_INFO],
+        _bag("s.bag"),
+        "--left-joint",
+    ),
+    (
+        "import-bag no image topic",
+        ["import-bag", "s.bag", "--odom-topic", "/odom"],
+        _nothing,
+        "required",
+    ),
+    (
+        "import-bag bad robot name",
+        ["import-bag", "s.bag", *BAG_TOPICS, *BAG_INFO, "--robot", "../up"],
+        _bag("s.bag"),
+        "folder name",
+    ),
+    (
+        "import-bag out not ours",
+        ["import-bag", "s.bag", *BAG_TOPICS, *BAG_INFO, "--out", "user"],
+        _both(_bag("s.bag"), _file("user/notes.txt")),
+        "not a dataset written by vslam_fg",
+    ),
+    (
         "emulator bad dialect",
         ["emulate-koala", "--dialect", "khepera4"],
         _nothing,
@@ -542,6 +649,7 @@ def test_the_table_covers_every_subcommand() -> None:
         " ".join(c[1][:2]) for c in CASES if c[1][:1] in (["map"], ["team"])
     }
     assert {"replay", "simulate", "demo", "bench", "navigate", "emulate-koala"} <= covered
+    assert "import-bag" in covered
     assert {"study", "team replay", "team simulate"} <= covered
     assert {"map info", "map plot", "map merge"} <= covered
     assert any("--explain-goal" in c[1] for c in CASES)

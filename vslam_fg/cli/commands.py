@@ -598,3 +598,40 @@ def emulate_koala(args: argparse.Namespace) -> int:
     finally:
         emu.close()
     return 0
+
+
+def import_bag(args: argparse.Namespace) -> int:
+    """``vslam-fg import-bag BAG --image-topic T --odom-topic T [--camera-info-topic T]``."""
+    from vslam_fg.errors import ConfigError
+    from vslam_fg.geometry.camera import CameraMount
+    from vslam_fg.io.rosbag import BagImportParams, BagTopics
+    from vslam_fg.jobs.import_bag import import_bag as import_job
+    from vslam_fg.models.unicycle import WheelParams
+
+    given = [getattr(args, k) for k in ("fx", "fy", "cx", "cy")]
+    if any(v is not None for v in given) and not all(v is not None for v in given):
+        raise ConfigError("give all four of --fx --fy --cx --cy, or none")
+    wheels_given = (args.wheel_radius, args.axle_length)
+    if (wheels_given[0] is None) != (wheels_given[1] is None):
+        raise ConfigError("give both --wheel-radius and --axle-length, or neither")
+    wheels = (
+        WheelParams(wheel_radius_m=args.wheel_radius, axle_length_m=args.axle_length)
+        if args.wheel_radius is not None
+        else None
+    )
+    params = BagImportParams(
+        robot=args.robot,
+        intrinsics=(args.fx, args.fy, args.cx, args.cy) if given[0] is not None else None,
+        left_joint=args.left_joint,
+        right_joint=args.right_joint,
+        wheels=wheels,
+        mount=CameraMount(forward_m=args.camera_forward, height_m=args.camera_height),
+        max_seconds=args.max_seconds,
+    )
+    topics = BagTopics(
+        image=args.image_topic, odometry=args.odom_topic, camera_info=args.camera_info_topic
+    )
+    t0 = time.perf_counter()
+    doc = import_job(args.bag, args.out, topics, params, force=bool(args.force))
+    _emit({**doc, "wall_s": round(time.perf_counter() - t0, 3)})
+    return 0

@@ -70,6 +70,8 @@ positive = _number("a positive number", low=0.0, low_open=True, integer=False)
 positive_int = _number("a positive integer", low=0, low_open=True, integer=True)
 nonneg_int = _number("an integer >= 0", low=0, low_open=False, integer=True)
 any_int = _number("an integer", low=None, low_open=False, integer=True)
+nonneg = _number("a number >= 0", low=0.0, low_open=False, integer=False)
+finite = _number("a finite number", low=None, low_open=False, integer=False)
 
 
 def probability(text: str) -> float:
@@ -529,6 +531,55 @@ def build_parser() -> argparse.ArgumentParser:
         help="replace an existing map file at --out (never other files)",
     )
     tp.set_defaults(func=_lazy("team_share"))
+
+    p = sub.add_parser(
+        "import-bag",
+        help="turn a ROS 1 or ROS 2 bag into a dataset",
+        description=(
+            "Read one camera's images (Image or CompressedImage), its CameraInfo and one "
+            "odometry topic (Odometry, or JointState wheel angles) from a ROS 1 .bag file or "
+            "a ROS 2 bag folder (.db3 or .mcap) and write a dataset folder; print a JSON "
+            "summary. Distorted images are undistorted with the CameraInfo; no groundtruth "
+            "is written."
+        ),
+    )
+    p.add_argument("bag", help="a ROS 1 .bag file or a ROS 2 bag folder")
+    p.add_argument("--image-topic", required=True, metavar="T", help="Image or CompressedImage")
+    p.add_argument("--odom-topic", required=True, metavar="T", help="Odometry or JointState")
+    p.add_argument("--camera-info-topic", default=None, metavar="T", help="CameraInfo topic")
+    for flag in ("fx", "fy", "cx", "cy"):
+        p.add_argument(
+            f"--{flag}",
+            type=positive if flag in ("fx", "fy") else nonneg,
+            default=None,
+            help=f"{flag} in pixels, without --camera-info-topic",
+        )
+    p.add_argument("--left-joint", default=None, help="left wheel joint name (JointState)")
+    p.add_argument("--right-joint", default=None, help="right wheel joint name (JointState)")
+    p.add_argument("--wheel-radius", type=positive, default=None, help="metres (JointState)")
+    p.add_argument("--axle-length", type=positive, default=None, help="metres (JointState)")
+    p.add_argument(
+        "--camera-forward",
+        type=finite,
+        default=0.0,
+        help="optical centre ahead of the axle midpoint, m (default: 0)",
+    )
+    p.add_argument(
+        "--camera-height",
+        type=finite,
+        default=0.3,
+        help="optical centre above the floor, m (default: 0.3)",
+    )
+    p.add_argument("--robot", default="robot", help="robot name in the dataset (default: robot)")
+    p.add_argument(
+        "--max-seconds",
+        type=positive,
+        default=None,
+        help="import only the first S s of the bag (bag receive time)",
+    )
+    p.add_argument("--out", default="bag_dataset", help="dataset folder (default: bag_dataset)")
+    p.add_argument("--force", action="store_true", help="replace a dataset vslam-fg wrote at --out")
+    p.set_defaults(func=_lazy("import_bag"))
 
     p = sub.add_parser("map", help="inspect saved maps", description="Inspect a saved map file.")
     msub = p.add_subparsers(dest="map_command", metavar="MAP_COMMAND", parser_class=Parser)

@@ -1,0 +1,78 @@
+"""``vslam-fg import-bag`` as a user runs it: a bag in, a dataset that replays out."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from bag_samples import IMAGE_TOPIC, INFO_TOPIC, ODOM_TOPIC, write_sample_bag
+
+from vslam_fg.cli.main import main
+from vslam_fg.geometry import se2
+from vslam_fg.io.dataset import read_dataset
+from vslam_fg.io.tum import read_tum
+
+#: the dead-reckoning replay of an imported Odometry topic against the Odometry poses, m and
+#: rad (the TUM file holds repr floats: the only error is the integration's rounding)
+REPLAY_TOL = 1e-9
+
+
+def test_import_bag_then_replay_gives_back_the_odometry_poses(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    bag = tmp_path / "drive"
+    truth = write_sample_bag(bag, fmt="mcap", image="jpeg", n_images=12)
+    ds = tmp_path / "ds"
+    argv = [
+        "import-bag",
+        str(bag),
+        "--image-topic",
+        IMAGE_TOPIC,
+        "--odom-topic",
+        ODOM_TOPIC,
+        "--camera-info-topic",
+        INFO_TOPIC,
+        "--out",
+        str(ds),
+        "--robot",
+        "koala",
+    ]
+    assert main(argv) == 0
+    doc = json.loads(capsys.readouterr().out)
+    assert doc["dataset"] == str(ds) and doc["images"]["messages"] == 12
+    assert doc["odometry"]["messages"] == truth.odom_t_ns.size
+    assert read_dataset(ds).robots["koala"].images is not None
+    # the same again is refused in one line, and replaced with --force
+    assert main(argv) == 2
+    assert "--force" in capsys.readouterr().err
+    assert main([*argv, "--force"]) == 0
+    capsys.readouterr()
+
+    rep = tmp_path / "rep"
+    rc = main(
+        [
+            "replay",
+            str(ds),
+            "--frontend",
+            "images",
+            "--estimator",
+            "dead_reckoning",
+            "--no-plots",
+            "--no-progress",
+            "--out",
+            str(rep),
+        ]
+    )
+    assert rc == 0
+    traj = read_tum(rep / "dead_reckoning" / "koala.tum")
+    p = truth.odom_pose_xyt
+    rel = se2.between(np.broadcast_to(p[0], p.shape), p)
+    k = np.searchsorted(truth.odom_t_ns, traj.t_ns)
+    np.testing.assert_array_equal(truth.odom_t_ns[k], traj.t_ns)
+    d = traj.pose_xyt - rel[k]
+    d[:, 2] = se2.wrap_angle(d[:, 2])
+    assert np.abs(d).max() < REPLAY_TOL
+    # the whole drive is there: from the first stamp to the last
+    assert traj.t_ns[0] == truth.odom_t_ns[0] and traj.t_ns[-1] == truth.odom_t_ns[-1]
