@@ -530,7 +530,7 @@ CASES: list[tuple[str, list[str], Setup, str]] = [
         "import-bag nan odometry",
         ["import-bag", "s.bag", *BAG_TOPICS, *BAG_INFO],
         _bag("s.bag", nan_odometry_at=5),
-        "topic /odom: message 5: pose.position.x is nan",
+        "topic /odom: message 5: pose.pose.position.x is nan",
     ),
     (
         "import-bag no intrinsics",

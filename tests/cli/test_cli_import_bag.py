@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from bag_samples import IMAGE_TOPIC, INFO_TOPIC, ODOM_TOPIC, write_sample_bag
+from bag_samples import GROUNDTRUTH_TOPIC, IMAGE_TOPIC, INFO_TOPIC, ODOM_TOPIC, write_sample_bag
 
 from vslam_fg.cli.main import main
 from vslam_fg.geometry import se2
@@ -76,3 +76,21 @@ def test_import_bag_then_replay_gives_back_the_odometry_poses(
     assert np.abs(d).max() < REPLAY_TOL
     # the whole drive is there: from the first stamp to the last
     assert traj.t_ns[0] == truth.odom_t_ns[0] and traj.t_ns[-1] == truth.odom_t_ns[-1]
+
+
+def test_import_bag_with_groundtruth_scores_dead_reckoning_at_zero_error(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """Perfect odometry from the first groundtruth pose: the raw ATE is rounding only."""
+    bag = tmp_path / "drive.bag"
+    write_sample_bag(bag, fmt="ros1", n_images=8, groundtruth=True)
+    ds = tmp_path / "ds"
+    argv = ["import-bag", str(bag), "--image-topic", IMAGE_TOPIC, "--odom-topic", ODOM_TOPIC]
+    argv += ["--camera-info-topic", INFO_TOPIC, "--groundtruth-topic", GROUNDTRUTH_TOPIC]
+    assert main([*argv, "--out", str(ds)]) == 0
+    assert json.loads(capsys.readouterr().out)["groundtruth"]["messages"] == 29
+    rep = tmp_path / "rep"
+    replay = ["replay", str(ds), "--frontend", "images", "--estimator", "dead_reckoning"]
+    assert main([*replay, "--no-plots", "--no-progress", "--out", str(rep)]) == 0
+    summary = json.loads(capsys.readouterr().out)["summary"]["dead_reckoning"]
+    assert summary["online_ate_raw_rmse_m"] < REPLAY_TOL

@@ -17,6 +17,7 @@ from typing import Any, Literal
 import numpy as np
 from numpy.typing import NDArray
 
+from vslam_fg.geometry import se2
 from vslam_fg.models.unicycle import WheelParams, integrate, unicycle_to_wheels
 
 BagFormat = Literal["ros1", "db3", "mcap"]
@@ -26,6 +27,9 @@ IMAGE_TOPIC = "/camera/image_raw"
 INFO_TOPIC = "/camera/camera_info"
 ODOM_TOPIC = "/odom"
 JOINT_TOPIC = "/joint_states"
+GROUNDTRUTH_TOPIC = "/mocap/pose"
+#: the groundtruth's frame: map_T_odom (the Odometry frame seen from the motion capture)
+MAP_T_ODOM = (0.2, -0.1, 0.3)
 RIGHT_JOINT = "wheel_right_joint"
 LEFT_JOINT = "wheel_left_joint"
 WHEELS = WheelParams(wheel_radius_m=0.033, axle_length_m=0.16)
@@ -50,6 +54,7 @@ class BagTruth:
         odom_pose_xyt: (N, 3) the Odometry poses in the bag's odometry frame.
         wheel_rl_rad: (N, 2) the accumulated right and left wheel angles of the JointStates.
         start_xyt: the first pose.
+        groundtruth_xyt: (N, 3) the groundtruth poses (at the odometry stamps), ``map_T_robot``.
     """
 
     image_t_ns: NDArray[np.int64]
@@ -58,6 +63,7 @@ class BagTruth:
     odom_pose_xyt: NDArray[np.float64]
     wheel_rl_rad: NDArray[np.float64]
     start_xyt: NDArray[np.float64] = field(default_factory=lambda: np.zeros(3))
+    groundtruth_xyt: NDArray[np.float64] = field(default_factory=lambda: np.zeros((0, 3)))
 
 
 def drive(
@@ -179,6 +185,17 @@ class _Msgs:
             ),
         )
 
+    def pose_stamped(self, t_ns: int, seq: int, pose: NDArray[np.float64]) -> Any:
+        g = self.t
+        qx, qy, qz, qw = _quaternion_z(float(pose[2]))
+        return g["geometry_msgs/msg/PoseStamped"](
+            header=self.header(t_ns, "map", seq),
+            pose=g["geometry_msgs/msg/Pose"](
+                position=g["geometry_msgs/msg/Point"](x=float(pose[0]), y=float(pose[1]), z=0.0),
+                orientation=g["geometry_msgs/msg/Quaternion"](x=qx, y=qy, z=qz, w=qw),
+            ),
+        )
+
     def joints(self, t_ns: int, seq: int, right: float, left: float) -> Any:
         return self.t["sensor_msgs/msg/JointState"](
             header=self.header(t_ns, "", seq),
@@ -206,6 +223,8 @@ def write_sample_bag(
     distortion: list[float] | None = None,
     shuffle_odometry: bool = False,
     nan_odometry_at: int | None = None,
+    groundtruth: bool = False,
+    zero_joint_stamps: bool = False,
     seed: int = 0,
 ) -> BagTruth:
     """Write a sample bag (a .bag file for ros1, a folder for db3 and mcap); return its truth.
@@ -224,6 +243,8 @@ def write_sample_bag(
         distortion: the CameraInfo's D (default five zeros).
         shuffle_odometry: swap two odometry messages' order in the bag (stamps unchanged).
         nan_odometry_at: put NaN in the x of this odometry message (bag order).
+        groundtruth: write PoseStamped groundtruth (``MAP_T_ODOM`` times the Odometry poses).
+        zero_joint_stamps: leave the JointStates' header stamps zero (some drivers do).
         seed: seed of the images.
     """
     from rosbags.rosbag1 import Writer as Writer1
@@ -242,6 +263,7 @@ def write_sample_bag(
     odo_t = T0_NS + odo_dt * np.arange(n_odo, dtype=np.int64)
     start = (1.5, -0.7, 2.8)
     poses, arcs = drive(n_odo, odo_dt, start)
+    gt = se2.compose(np.broadcast_to(np.asarray(MAP_T_ODOM), poses.shape), poses)
     # wheel angles that drive the same arcs
     dr, dl = unicycle_to_wheels(WHEELS, arcs[:, 0], arcs[:, 1])
     wheels = np.concatenate([np.zeros((1, 2)), np.cumsum(np.column_stack([dr, dl]), axis=0)])
@@ -260,7 +282,12 @@ def write_sample_bag(
         if nan_odometry_at == i:
             pose[0] = math.nan
         odo_msgs.append(m.odometry(int(t), i, pose))
-        events.append((int(t) + LATENCY_NS, JOINT_TOPIC, m.joints(int(t), i, *wheels[i])))
+        t_joint = 0 if zero_joint_stamps else int(t)
+        events.append((int(t) + LATENCY_NS, JOINT_TOPIC, m.joints(t_joint, i, *wheels[i])))
+        if groundtruth:
+            events.append(
+                (int(t) + LATENCY_NS, GROUNDTRUTH_TOPIC, m.pose_stamped(int(t), i, gt[i]))
+            )
     if shuffle_odometry:
         # messages 3 and 4 recorded in swapped order: their stamps go backwards in the bag
         odo_msgs[3], odo_msgs[4] = odo_msgs[4], odo_msgs[3]
@@ -277,6 +304,7 @@ def write_sample_bag(
         INFO_TOPIC: "sensor_msgs/msg/CameraInfo",
         ODOM_TOPIC: "nav_msgs/msg/Odometry",
         JOINT_TOPIC: "sensor_msgs/msg/JointState",
+        GROUNDTRUTH_TOPIC: "geometry_msgs/msg/PoseStamped",
     }
     if ros1:
         w1 = Writer1(path)
@@ -290,7 +318,9 @@ def write_sample_bag(
     cons: dict[str, Any] = {}
     try:
         for topic, typ in types.items():
-            if topic == INFO_TOPIC and not camera_info:
+            if (topic == INFO_TOPIC and not camera_info) or (
+                topic == GROUNDTRUTH_TOPIC and not groundtruth
+            ):
                 continue
             cons[topic] = writer.add_connection(topic, typ, typestore=m.ts)
         for t_recv, topic, msg in events:
@@ -304,4 +334,5 @@ def write_sample_bag(
         odom_pose_xyt=poses,
         wheel_rl_rad=wheels,
         start_xyt=np.asarray(start, dtype=np.float64),
+        groundtruth_xyt=gt,
     )

@@ -16,10 +16,12 @@ import cv2
 import numpy as np
 import pytest
 from bag_samples import (
+    GROUNDTRUTH_TOPIC,
     IMAGE_TOPIC,
     INFO_TOPIC,
     JOINT_TOPIC,
     K_PX,
+    LATENCY_NS,
     LEFT_JOINT,
     ODOM_TOPIC,
     RIGHT_JOINT,
@@ -223,7 +225,7 @@ def test_nan_odometry_names_the_topic_and_message(tmp_path: Path) -> None:
         import_bag(bag, tmp_path / "ds", TOPICS)
     msg = _one_line(exc)
     assert msg.startswith(str(bag))
-    assert f"topic {ODOM_TOPIC}: message 5: pose.position.x is nan" in msg
+    assert f"topic {ODOM_TOPIC}: message 5: pose.pose.position.x is nan" in msg
     _no_output(tmp_path, {"in_bag"})
 
 
@@ -338,3 +340,38 @@ def test_yaw_and_velocity_helpers_known_answers() -> None:
     vw, lateral = velocity_from_poses(t, np.array([[0.0, 0.0, 0.0], [1.0, 1.0, np.pi / 2]]))
     np.testing.assert_allclose(vw, [[np.pi / 4, np.pi / 4], [0.0, 0.0]], atol=1e-15)
     assert abs(lateral[0]) < 1e-15
+
+
+def test_groundtruth_topic_gives_the_groundtruth_stream(tmp_path: Path) -> None:
+    bag = _bag(tmp_path, "db3")
+    truth = write_sample_bag(bag, fmt="db3", groundtruth=True)
+    topics = BagTopics(
+        image=IMAGE_TOPIC,
+        odometry=ODOM_TOPIC,
+        camera_info=INFO_TOPIC,
+        groundtruth=GROUNDTRUTH_TOPIC,
+    )
+    doc = import_bag(bag, tmp_path / "ds", topics)
+    assert doc["groundtruth"] == {
+        "messages": truth.odom_t_ns.size,
+        "type": "geometry_msgs/msg/PoseStamped",
+    }
+    robot = _robot(tmp_path / "ds")
+    assert robot.groundtruth is not None
+    np.testing.assert_array_equal(robot.groundtruth.t_ns, truth.odom_t_ns)
+    assert _pose_error(robot.groundtruth.pose_xyt, truth.groundtruth_xyt) < POSE_TOL
+    # dead reckoning from the first groundtruth pose follows the groundtruth
+    assert _pose_error(dead_reckoning(robot).pose_xyt, truth.groundtruth_xyt) < POSE_TOL
+
+
+def test_zero_stamps_fall_back_to_the_bag_time(tmp_path: Path) -> None:
+    bag = _bag(tmp_path, "ros1")
+    truth = write_sample_bag(bag, fmt="ros1", zero_joint_stamps=True)
+    params = BagImportParams(left_joint=LEFT_JOINT, right_joint=RIGHT_JOINT, wheels=WHEELS)
+    topics = BagTopics(image=IMAGE_TOPIC, odometry=JOINT_TOPIC, camera_info=INFO_TOPIC)
+    doc = import_bag(bag, tmp_path / "ds", topics, params)
+    assert doc["stamps_from_bag_time"] == {JOINT_TOPIC: truth.odom_t_ns.size}
+    robot = _robot(tmp_path / "ds")
+    np.testing.assert_array_equal(robot.odometry.t_ns, truth.odom_t_ns + LATENCY_NS)
+    assert robot.images is not None
+    np.testing.assert_array_equal(robot.images.t_ns, truth.image_t_ns)

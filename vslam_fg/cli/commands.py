@@ -629,7 +629,10 @@ def import_bag(args: argparse.Namespace) -> int:
         max_seconds=args.max_seconds,
     )
     topics = BagTopics(
-        image=args.image_topic, odometry=args.odom_topic, camera_info=args.camera_info_topic
+        image=args.image_topic,
+        odometry=args.odom_topic,
+        camera_info=args.camera_info_topic,
+        groundtruth=args.groundtruth_topic,
     )
     t0 = time.perf_counter()
     doc = import_job(args.bag, args.out, topics, params, force=bool(args.force))

@@ -547,6 +547,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--image-topic", required=True, metavar="T", help="Image or CompressedImage")
     p.add_argument("--odom-topic", required=True, metavar="T", help="Odometry or JointState")
     p.add_argument("--camera-info-topic", default=None, metavar="T", help="CameraInfo topic")
+    p.add_argument(
+        "--groundtruth-topic",
+        default=None,
+        metavar="T",
+        help="true poses (Odometry, PoseStamped or PoseWithCovarianceStamped), if any",
+    )
     for flag in ("fx", "fy", "cx", "cy"):
         p.add_argument(
             f"--{flag}",

@@ -34,8 +34,12 @@ Mapping onto the records (frames as in DESIGN.md):
   when the robot moved along arcs. The twist fields are not used. Or
   ``sensor_msgs/msg/JointState``: the positions (rad) of the named left and right wheel
   joints, stored as ``wheel_angles`` (which need the wheel radius and the axle length).
-* **Not written.** No groundtruth (a bag has none), no features (the replay's image front end
-  tracks the images), no landmarks.
+* **Groundtruth.** None, unless a groundtruth topic is named (``nav_msgs/msg/Odometry``,
+  ``geometry_msgs/msg/PoseStamped`` or ``PoseWithCovarianceStamped``, e.g. motion capture):
+  its planar poses, in its own frame, sorted and checked like the odometry. The replay then
+  starts every estimator at its first pose and scores against it.
+* **Not written.** No features (the replay's image front end tracks the images), no
+  landmarks.
 
 Every problem is one :class:`~vslam_fg.errors.FormatError` line naming the bag (and the topic,
 and the message index counted from 0 in the bag's order, where there is one): a missing topic,
@@ -71,6 +75,7 @@ from vslam_fg.records import (
     OdometryStream,
     RobotCalibration,
     RobotData,
+    Trajectory,
 )
 
 FloatArray = NDArray[np.float64]
@@ -82,6 +87,11 @@ log = logging.getLogger(__name__)
 IMAGE_TYPES = ("sensor_msgs/msg/Image", "sensor_msgs/msg/CompressedImage")
 CAMERA_INFO_TYPE = "sensor_msgs/msg/CameraInfo"
 ODOMETRY_TYPES = ("nav_msgs/msg/Odometry", "sensor_msgs/msg/JointState")
+GROUNDTRUTH_TYPES = (
+    "nav_msgs/msg/Odometry",
+    "geometry_msgs/msg/PoseStamped",
+    "geometry_msgs/msg/PoseWithCovarianceStamped",
+)
 #: raw encodings accepted, and their channel count
 RAW_ENCODINGS = {"mono8": 1, "8UC1": 1, "bgr8": 3, "8UC3": 3, "rgb8": 3}
 #: the distortion models the importer can undo (OpenCV's radial-tangential model)
@@ -100,11 +110,14 @@ class BagTopics:
         image: ``sensor_msgs/msg/Image`` or ``sensor_msgs/msg/CompressedImage`` topic.
         odometry: ``nav_msgs/msg/Odometry`` or ``sensor_msgs/msg/JointState`` topic.
         camera_info: ``sensor_msgs/msg/CameraInfo`` topic (None: intrinsics given instead).
+        groundtruth: optional ``nav_msgs/msg/Odometry``, ``geometry_msgs/msg/PoseStamped`` or
+            ``PoseWithCovarianceStamped`` topic of true poses (e.g. a motion-capture system).
     """
 
     image: str
     odometry: str
     camera_info: str | None = None
+    groundtruth: str | None = None
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -239,6 +252,29 @@ def yaw_from_quaternion(x: float, y: float, z: float, w: float) -> tuple[float, 
     return yaw, math.acos(max(-1.0, min(1.0, zz)))
 
 
+def _planar_pose(
+    bag: Path, topic: str, index: int, pose: Any, field: str
+) -> tuple[float, float, float, float]:
+    """Return ``(x, y, yaw, tilt)`` of a ``geometry_msgs/msg/Pose`` (finite, a rotation)."""
+    pos, q = pose.position, pose.orientation
+    vals = {
+        f"{field}.position.x": float(pos.x),
+        f"{field}.position.y": float(pos.y),
+        f"{field}.orientation.x": float(q.x),
+        f"{field}.orientation.y": float(q.y),
+        f"{field}.orientation.z": float(q.z),
+        f"{field}.orientation.w": float(q.w),
+    }
+    _finite(bag, topic, index, **vals)
+    qx, qy, qz, qw = (float(q.x), float(q.y), float(q.z), float(q.w))
+    if math.sqrt(qx * qx + qy * qy + qz * qz + qw * qw) < MIN_QUATERNION_NORM:
+        raise FormatError(
+            bag, f"topic {topic}: message {index}: the orientation quaternion is zero (no rotation)"
+        )
+    yaw, tilt = yaw_from_quaternion(qx, qy, qz, qw)
+    return float(pos.x), float(pos.y), yaw, tilt
+
+
 def _raw_pixels(bag: Path, topic: str, index: int, msg: Any) -> U8Array:
     enc = str(msg.encoding)
     if enc not in RAW_ENCODINGS:
@@ -337,8 +373,10 @@ def _odometry_values(
     index: IntArray,
     values: FloatArray,
     report: dict[str, Any],
+    *,
+    min_rows: int = 2,
 ) -> tuple[IntArray, FloatArray, IntArray]:
-    """Sort odometry samples by time, drop identical repeats, refuse conflicting ones."""
+    """Sort pose or odometry samples by time, drop identical repeats, refuse conflicting ones."""
     order = _order(bag, topic, t_ns, report)
     t, idx, vals = t_ns[order], index[order], values[order]
     if t.size > 1:
@@ -349,8 +387,7 @@ def _odometry_values(
             raise FormatError(
                 bag,
                 f"topic {topic}: messages {int(idx[i])} and {int(idx[i + 1])} have the same "
-                f"stamp {int(t[i])} ns and different values (odometry holds one sample per "
-                "time)",
+                f"stamp {int(t[i])} ns and different values (one sample per time)",
             )
         if same.size:
             log.warning("%s: topic %s: dropped %d repeated messages", bag, topic, same.size)
@@ -358,9 +395,9 @@ def _odometry_values(
             keep = np.ones(t.size, dtype=bool)
             keep[same + 1] = False
             t, idx, vals = t[keep], idx[keep], vals[keep]
-    if t.size < 2:
+    if t.size < min_rows:
         raise FormatError(
-            bag, f"topic {topic}: {t.size} message(s) in the import window (odometry needs 2)"
+            bag, f"topic {topic}: {t.size} message(s) in the import window (it needs {min_rows})"
         )
     return t, vals, idx
 
@@ -496,8 +533,21 @@ def _read_open(
     counters = {topics.image: 0, topics.odometry: 0}
     tilt_max = 0.0
     encodings: set[str] = set()
-    with _damaged(bag, f"topics {topics.image}, {topics.odometry}"):
-        for con, t_bag, raw in reader.messages(connections=img_cons + odo_cons, stop=stop):
+    gt_t: list[int] = []
+    gt_index: list[int] = []
+    gt_vals: list[tuple[float, float, float]] = []
+    gt_cons: list[Any] = []
+    if topics.groundtruth is not None:
+        if topics.groundtruth in (topics.image, topics.odometry):
+            raise ConfigError(
+                f"--groundtruth-topic {topics.groundtruth}: is also the image or odometry topic"
+            )
+        gt_cons = _connections(bag, reader, topics.groundtruth, GROUNDTRUTH_TYPES)
+        bag_time[topics.groundtruth] = 0
+        counters[topics.groundtruth] = 0
+    cons = img_cons + odo_cons + gt_cons
+    with _damaged(bag, f"topics {', '.join(sorted(counters))}"):
+        for con, t_bag, raw in reader.messages(connections=cons, stop=stop):
             topic = str(con.topic)
             index = counters[topic]
             counters[topic] += 1
@@ -526,7 +576,7 @@ def _read_open(
                 img_t.append(t)
                 img_rel.append(rel)
                 img_index.append(index)
-            elif joints:
+            elif topic == topics.odometry and joints:
                 names = [str(n) for n in msg.name]
                 pos = np.asarray(msg.position, dtype=np.float64).reshape(-1)
                 vals: list[float] = []
@@ -547,36 +597,21 @@ def _read_open(
                 odo_t.append(t)
                 odo_index.append(index)
                 odo_vals.append((vals[0], vals[1], 0.0))
-            else:
-                pose = msg.pose.pose
-                pos3, q = pose.position, pose.orientation
-                _finite(
-                    bag,
-                    topic,
-                    index,
-                    **{
-                        "pose.position.x": float(pos3.x),
-                        "pose.position.y": float(pos3.y),
-                        "pose.orientation.x": float(q.x),
-                        "pose.orientation.y": float(q.y),
-                        "pose.orientation.z": float(q.z),
-                        "pose.orientation.w": float(q.w),
-                    },
-                )
-                qn = math.sqrt(
-                    float(q.x) ** 2 + float(q.y) ** 2 + float(q.z) ** 2 + float(q.w) ** 2
-                )
-                if qn < MIN_QUATERNION_NORM:
-                    raise FormatError(
-                        bag,
-                        f"topic {topic}: message {index}: the orientation quaternion is zero "
-                        "(no rotation)",
-                    )
-                yaw, tilt = yaw_from_quaternion(float(q.x), float(q.y), float(q.z), float(q.w))
+            elif topic == topics.odometry:
+                x, y, yaw, tilt = _planar_pose(bag, topic, index, msg.pose.pose, "pose.pose")
                 tilt_max = max(tilt_max, tilt)
                 odo_t.append(t)
                 odo_index.append(index)
-                odo_vals.append((float(pos3.x), float(pos3.y), yaw))
+                odo_vals.append((x, y, yaw))
+            else:
+                is_odo = con.msgtype == "nav_msgs/msg/Odometry"
+                pose_msg = msg.pose.pose if is_odo else msg.pose
+                x, y, yaw, _tilt = _planar_pose(
+                    bag, topic, index, pose_msg, "pose.pose" if is_odo else "pose"
+                )
+                gt_t.append(t)
+                gt_index.append(index)
+                gt_vals.append((x, y, yaw))
     if not img_t:
         raise FormatError(bag, f"topic {topics.image}: no messages in the import window")
     if not odo_t:
@@ -645,6 +680,26 @@ def _read_open(
             "first_pose_xyt": start,
         }
 
+    groundtruth = None
+    if topics.groundtruth is not None:
+        if not gt_t:
+            raise FormatError(bag, f"topic {topics.groundtruth}: no messages in the import window")
+        gtt, gvals, _gidx = _odometry_values(
+            bag,
+            topics.groundtruth,
+            np.asarray(gt_t, dtype=np.int64),
+            np.asarray(gt_index, dtype=np.int64),
+            np.asarray(gt_vals, dtype=np.float64).reshape(-1, 3),
+            report,
+            min_rows=1,
+        )
+        groundtruth = Trajectory(t_ns=gtt, pose_xyt=gvals)
+        meta["groundtruth"] = (
+            f"{gt_cons[0].msgtype} poses on {topics.groundtruth} (x, y and the yaw of the "
+            "quaternion), in that topic's frame"
+        )
+        report["groundtruth"] = {"messages": int(gtt.size), "type": str(gt_cons[0].msgtype)}
+
     assert img_shape is not None
     h, w = int(img_shape[0]), int(img_shape[1])
     if info is not None:
@@ -691,6 +746,7 @@ def _read_open(
         name=p.robot,
         calibration=RobotCalibration(camera=camera, mount=p.mount, wheels=wheels),
         odometry=odometry,
+        groundtruth=groundtruth,
         images=ImageIndex(t_ns=it, relpath=rel_sorted),
     )
     report.update(

@@ -55,7 +55,14 @@ def import_bag(
         try:
             written = write_dataset(got.dataset, out_path, image_root=tmp, overwrite=force)
         except ConfigError as exc:
-            topic = topics.odometry if " odometry" in str(exc) else topics.image
+            text = str(exc)
+            topic = (
+                topics.odometry
+                if " odometry" in text
+                else topics.groundtruth
+                if " groundtruth" in text and topics.groundtruth is not None
+                else topics.image
+            )
             raise ConfigError(f"{bag_path}: topic {topic}: {exc}") from None
     robot = next(iter(got.dataset.robots.values()))
     return {
