@@ -375,3 +375,14 @@ def test_zero_stamps_fall_back_to_the_bag_time(tmp_path: Path) -> None:
     np.testing.assert_array_equal(robot.odometry.t_ns, truth.odom_t_ns + LATENCY_NS)
     assert robot.images is not None
     np.testing.assert_array_equal(robot.images.t_ns, truth.image_t_ns)
+
+
+def test_odometry_jump_is_refused_naming_the_two_messages(tmp_path: Path) -> None:
+    bag = _bag(tmp_path, "ros1")
+    write_sample_bag(bag, fmt="ros1", jump_odometry_at=7)
+    with pytest.raises(FormatError) as exc:
+        import_bag(bag, tmp_path / "ds", TOPICS)
+    msg = _one_line(exc)
+    assert msg.startswith(f"{bag}: topic {ODOM_TOPIC}: messages 6 to 7: the robot moves at 200.4")
+    assert "a jump in the odometry?" in msg
+    _no_output(tmp_path, {"in.bag"})

@@ -66,7 +66,7 @@ from vslam_fg.errors import ConfigError, FormatError
 from vslam_fg.files import atomic_write_bytes
 from vslam_fg.geometry import se2
 from vslam_fg.geometry.camera import CameraMount, PinholeCamera
-from vslam_fg.io.dataset_format import NAME_RE, RESERVED_NAMES
+from vslam_fg.io.dataset_format import DEFAULT_LIMITS, NAME_RE, RESERVED_NAMES
 from vslam_fg.models.unicycle import WheelParams
 from vslam_fg.perception.geometry_check import arc_from_increment
 from vslam_fg.records import (
@@ -419,6 +419,23 @@ def velocity_from_poses(t_ns: IntArray, pose_xyt: FloatArray) -> tuple[FloatArra
     return np.concatenate([vw, np.zeros((1, 2))]), lateral
 
 
+def _check_speeds(bag: Path, topic: str, vw: FloatArray, index: IntArray) -> None:
+    """Refuse a speed or yaw rate the dataset format would refuse, naming the two messages."""
+    lim = DEFAULT_LIMITS
+    bad = np.flatnonzero(
+        (np.abs(vw[:, 0]) > lim.max_speed_mps) | (np.abs(vw[:, 1]) > lim.max_yaw_rate_radps)
+    )
+    if bad.size:
+        i = int(bad[0])
+        raise FormatError(
+            bag,
+            f"topic {topic}: messages {int(index[i])} to {int(index[i + 1])}: the robot moves "
+            f"at {vw[i, 0]:.4g} m/s, {vw[i, 1]:.4g} rad/s (the dataset format's limits are "
+            f"{lim.max_speed_mps:g} m/s and {lim.max_yaw_rate_radps:g} rad/s: a jump in the "
+            "odometry?)",
+        )
+
+
 def read_bag(
     bag: str | os.PathLike[str],
     topics: BagTopics,
@@ -632,7 +649,7 @@ def _read_open(
         )
 
     # odometry
-    ot, ovals, _oidx = _odometry_values(
+    ot, ovals, oidx = _odometry_values(
         bag,
         topics.odometry,
         np.asarray(odo_t, dtype=np.int64),
@@ -659,6 +676,7 @@ def _read_open(
         start = [float(v) for v in ovals[0]]
         pose = se2.between(np.broadcast_to(np.asarray(start), ovals.shape), ovals)
         values, lateral = velocity_from_poses(ot, pose)
+        _check_speeds(bag, topics.odometry, values, oidx)
         odometry = OdometryStream(t_ns=ot, kind="velocity", values=values)
         wheels = p.wheels if p.wheels is not None else NOMINAL_WHEELS
         lat = float(np.abs(lateral).max()) if lateral.size else 0.0
