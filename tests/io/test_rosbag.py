@@ -289,10 +289,13 @@ def test_empty_and_missing_bags_are_one_line(tmp_path: Path) -> None:
     (tmp_path / "notes.txt").write_text("x\n")
     with pytest.raises(FormatError, match=r"\*\.bag"):
         import_bag(tmp_path / "notes.txt", tmp_path / "ds", TOPICS)
+    (tmp_path / "x.db3").write_bytes(b"")
+    with pytest.raises(FormatError, match="a ROS 2 bag is a folder"):
+        import_bag(tmp_path / "x.db3", tmp_path / "ds", TOPICS)
     (tmp_path / "folder").mkdir()
     with pytest.raises(FormatError, match=r"no metadata\.yaml"):
         import_bag(tmp_path / "folder", tmp_path / "ds", TOPICS)
-    _no_output(tmp_path, {"empty.bag", "notes.txt", "folder"})
+    _no_output(tmp_path, {"empty.bag", "notes.txt", "x.db3", "folder"})
 
 
 def test_existing_output_is_refused_before_reading_then_replaced_with_force(

@@ -212,6 +212,12 @@ def _open_reader(bag: Path) -> Any:
                 bag, "not a ROS 2 bag: the folder has no metadata.yaml (a ROS 1 bag is a file)"
             )
     elif bag.is_file():
+        if bag.suffix in (".db3", ".mcap"):
+            raise FormatError(
+                bag,
+                f"a ROS 2 bag is a folder: give {bag.parent} (the folder holding metadata.yaml), "
+                f"not its {bag.suffix} storage file",
+            )
         if bag.suffix != ".bag":
             raise FormatError(
                 bag,
@@ -326,6 +332,11 @@ class _CameraInfo:
     model: str
     width_px: int
     height_px: int
+
+    @property
+    def distorted(self) -> bool:
+        """Whether any distortion coefficient is non-zero."""
+        return bool(np.any(self.dist != 0.0))
 
 
 def _read_camera_info(bag: Path, reader: Any, topic: str, connections: list[Any]) -> _CameraInfo:
@@ -503,11 +514,263 @@ def _connections(bag: Path, reader: Any, topic: str, allowed: tuple[str, ...]) -
     return cons
 
 
+@dataclass
+class _Samples:
+    """One topic's samples as read, in the bag's order: stamps, message indices, values."""
+
+    t_ns: list[int] = field(default_factory=list)
+    index: list[int] = field(default_factory=list)
+    values: list[tuple[float, ...]] = field(default_factory=list)
+
+    def add(self, t_ns: int, index: int, *values: float) -> None:
+        """Append one message's sample."""
+        self.t_ns.append(t_ns)
+        self.index.append(index)
+        self.values.append(values)
+
+    def arrays(self, width: int) -> tuple[IntArray, IntArray, FloatArray]:
+        """Return (N,) stamps, (N,) message indices and (N, width) values."""
+        n = len(self.t_ns)
+        vals = np.asarray(self.values, dtype=np.float64) if width else np.zeros((n, 0))
+        return (
+            np.asarray(self.t_ns, dtype=np.int64),
+            np.asarray(self.index, dtype=np.int64),
+            vals.reshape(n, width),
+        )
+
+
+@dataclass
+class _Streams:
+    """What one pass over the bag's messages collected (images already written as PNG)."""
+
+    images: _Samples = field(default_factory=_Samples)
+    relpath: list[str] = field(default_factory=list)
+    odometry: _Samples = field(default_factory=_Samples)
+    groundtruth: _Samples = field(default_factory=_Samples)
+    image_shape: tuple[int, ...] | None = None
+    encodings: set[str] = field(default_factory=set)
+    tilt_max_rad: float = 0.0
+    from_bag_time: dict[str, int] = field(default_factory=dict)
+
+
+def _image(bag: Path, topic: str, index: int, msgtype: str, msg: Any) -> tuple[U8Array, str]:
+    """Return the pixels of an Image or CompressedImage message and its encoding."""
+    if msgtype == "sensor_msgs/msg/Image":
+        return _raw_pixels(bag, topic, index, msg), str(msg.encoding)
+    return _compressed_pixels(bag, topic, index, msg), str(msg.format)
+
+
+def _wheel_angles(
+    bag: Path, topic: str, index: int, msg: Any, joints: tuple[str, str]
+) -> tuple[float, float]:
+    """Return the positions (rad) of the named joints of a JointState message."""
+    names = [str(n) for n in msg.name]
+    pos = np.asarray(msg.position, dtype=np.float64).reshape(-1)
+    vals: list[float] = []
+    for joint in joints:
+        if joint not in names:
+            raise FormatError(
+                bag,
+                f"topic {topic}: message {index}: no joint {joint!r} (it has "
+                f"{', '.join(names[:8]) or 'none'})",
+            )
+        j = names.index(joint)
+        if j >= pos.size:
+            raise FormatError(
+                bag, f"topic {topic}: message {index}: joint {joint!r} has no position"
+            )
+        vals.append(float(pos[j]))
+    _finite(bag, topic, index, **dict(zip(joints, vals, strict=True)))
+    return vals[0], vals[1]
+
+
+def _read_messages(
+    bag: Path,
+    reader: Any,
+    topics: BagTopics,
+    connections: list[Any],
+    image_dir: Path,
+    info: _CameraInfo | None,
+    joints: tuple[str, str] | None,
+    stop: int | None,
+) -> _Streams:
+    """One pass over the chosen topics: decode (and undistort) and write the images, collect
+    the odometry and groundtruth samples."""
+    from vslam_fg.perception.images import encode_png, undistort
+
+    out = _Streams()
+    counters: dict[str, int] = {}
+    for con, t_bag, raw in reader.messages(connections=connections, stop=stop):
+        topic = str(con.topic)
+        index = counters.get(topic, 0)
+        counters[topic] = index + 1
+        msg = reader.deserialize(raw, con.msgtype)
+        t, fallback = _stamp_ns(msg, int(t_bag))
+        if fallback:
+            out.from_bag_time[topic] = out.from_bag_time.get(topic, 0) + 1
+        if topic == topics.image:
+            img, encoding = _image(bag, topic, index, str(con.msgtype), msg)
+            out.encodings.add(encoding)
+            if out.image_shape is None:
+                out.image_shape = img.shape
+            elif img.shape != out.image_shape:
+                raise FormatError(
+                    bag,
+                    f"topic {topic}: message {index}: image of shape {img.shape}, the first "
+                    f"was {out.image_shape} (one camera has one image size)",
+                )
+            if info is not None and info.distorted:
+                img = undistort(img, info.k, info.dist)
+            name = f"{len(out.relpath):06d}.png"
+            atomic_write_bytes(image_dir / name, encode_png(img))
+            out.relpath.append(f"images/{name}")
+            out.images.add(t, index)
+        elif topic == topics.odometry and joints is not None:
+            out.odometry.add(t, index, *_wheel_angles(bag, topic, index, msg, joints), 0.0)
+        elif topic == topics.odometry:
+            x, y, yaw, tilt = _planar_pose(bag, topic, index, msg.pose.pose, "pose.pose")
+            out.tilt_max_rad = max(out.tilt_max_rad, tilt)
+            out.odometry.add(t, index, x, y, yaw)
+        else:
+            is_odo = con.msgtype == "nav_msgs/msg/Odometry"
+            pose_msg = msg.pose.pose if is_odo else msg.pose
+            field_name = "pose.pose" if is_odo else "pose"
+            x, y, yaw, _tilt = _planar_pose(bag, topic, index, pose_msg, field_name)
+            out.groundtruth.add(t, index, x, y, yaw)
+    return out
+
+
+def _image_index(bag: Path, topic: str, streams: _Streams, report: dict[str, Any]) -> ImageIndex:
+    """The images sorted by stamp; two images at one stamp are refused."""
+    t_ns, index, _ = streams.images.arrays(0)
+    if t_ns.size == 0:
+        raise FormatError(bag, f"topic {topic}: no messages in the import window")
+    order = _order(bag, topic, t_ns, report)
+    it = t_ns[order]
+    if it.size > 1 and np.any(np.diff(it) == 0):
+        i = int(np.flatnonzero(np.diff(it) == 0)[0])
+        raise FormatError(
+            bag,
+            f"topic {topic}: messages {int(index[order[i]])} and {int(index[order[i + 1]])} "
+            f"have the same stamp {int(it[i])} ns (one image per time)",
+        )
+    return ImageIndex(t_ns=it, relpath=tuple(streams.relpath[int(i)] for i in order))
+
+
+def _odometry(
+    bag: Path,
+    topic: str,
+    streams: _Streams,
+    p: BagImportParams,
+    joints: bool,
+    meta: dict[str, str],
+    report: dict[str, Any],
+) -> tuple[OdometryStream, WheelParams]:
+    """The odometry stream (velocity from Odometry poses, or wheel angles) and the wheels."""
+    t_ns, index, vals = streams.odometry.arrays(3)
+    if t_ns.size == 0:
+        raise FormatError(bag, f"topic {topic}: no messages in the import window")
+    ot, ovals, oidx = _odometry_values(bag, topic, t_ns, index, vals, report)
+    if joints:
+        assert p.wheels is not None
+        meta["odometry"] = (
+            f"JointState positions of {p.right_joint} (right) and {p.left_joint} (left), rad"
+        )
+        report["odometry"] = {"kind": "wheel_angles", "messages": int(ot.size)}
+        return OdometryStream(t_ns=ot, kind="wheel_angles", values=ovals[:, :2].copy()), p.wheels
+    start = [float(v) for v in ovals[0]]
+    pose = se2.between(np.broadcast_to(np.asarray(start), ovals.shape), ovals)
+    values, lateral = velocity_from_poses(ot, pose)
+    _check_speeds(bag, topic, values, oidx)
+    lat = float(np.abs(lateral).max()) if lateral.size else 0.0
+    tilt_deg = math.degrees(streams.tilt_max_rad)
+    meta["odometry"] = (
+        "Odometry poses in the frame of the first one, differenced into arcs, as velocity "
+        "samples (v, omega) held until the next message; the lateral motion is dropped "
+        f"(largest {lat:.3g} m per message); roll and pitch dropped (largest tilt "
+        f"{tilt_deg:.3g} deg)"
+    )
+    meta["odometry_start"] = (
+        f"the first Odometry pose (x, y, yaw) = ({start[0]!r}, {start[1]!r}, {start[2]!r}) "
+        "in the bag's odometry frame is this dataset's origin"
+    )
+    report["odometry"] = {
+        "kind": "velocity",
+        "messages": int(ot.size),
+        "largest_lateral_m": lat,
+        "largest_tilt_deg": tilt_deg,
+        "first_pose_xyt": start,
+    }
+    wheels = p.wheels if p.wheels is not None else NOMINAL_WHEELS
+    return OdometryStream(t_ns=ot, kind="velocity", values=values), wheels
+
+
+def _groundtruth(
+    bag: Path,
+    topic: str,
+    msgtype: str,
+    streams: _Streams,
+    meta: dict[str, str],
+    report: dict[str, Any],
+) -> Trajectory:
+    t_ns, index, vals = streams.groundtruth.arrays(3)
+    if t_ns.size == 0:
+        raise FormatError(bag, f"topic {topic}: no messages in the import window")
+    gt, gvals, _ = _odometry_values(bag, topic, t_ns, index, vals, report, min_rows=1)
+    meta["groundtruth"] = (
+        f"{msgtype} poses on {topic} (x, y and the yaw of the quaternion), in that topic's frame"
+    )
+    report["groundtruth"] = {"messages": int(gt.size), "type": msgtype}
+    return Trajectory(t_ns=gt, pose_xyt=gvals)
+
+
+def _camera(
+    bag: Path,
+    topics: BagTopics,
+    info: _CameraInfo | None,
+    shape: tuple[int, ...],
+    p: BagImportParams,
+    meta: dict[str, str],
+) -> PinholeCamera:
+    """The pinhole camera: CameraInfo's K (or the given intrinsics) and the images' size."""
+    h, w = int(shape[0]), int(shape[1])
+    if info is not None:
+        if (info.width_px, info.height_px) not in ((0, 0), (w, h)):
+            raise FormatError(
+                bag,
+                f"topic {topics.camera_info}: CameraInfo says {info.width_px}x{info.height_px}, "
+                f"the images on {topics.image} are {w}x{h}",
+            )
+        fx, fy, cx, cy = (float(info.k[0, 0]), float(info.k[1, 1]), info.k[0, 2], info.k[1, 2])
+        meta["camera"] = f"CameraInfo on {topics.camera_info} (K; image size {w}x{h})"
+        if info.distorted:
+            meta["undistorted"] = (
+                f"the images were undistorted with CameraInfo's {info.model} D = "
+                f"{[float(v) for v in info.dist]} (OpenCV), keeping K as the camera matrix"
+            )
+    else:
+        assert p.intrinsics is not None
+        fx, fy, cx, cy = p.intrinsics
+        meta["camera"] = f"given intrinsics (no CameraInfo); image size {w}x{h} from the images"
+    try:
+        return PinholeCamera(
+            fx_px=float(fx),
+            fy_px=float(fy),
+            cx_px=float(cx),
+            cy_px=float(cy),
+            width_px=w,
+            height_px=h,
+            min_depth_m=p.min_depth_m,
+            max_depth_m=p.max_depth_m,
+        )
+    except ConfigError as exc:
+        where = f"topic {topics.camera_info}: " if topics.camera_info else ""
+        raise FormatError(bag, f"{where}impossible intrinsics: {exc}") from None
+
+
 def _read_open(
     bag: Path, reader: Any, topics: BagTopics, image_root: Path, p: BagImportParams
 ) -> BagImport:
-    from vslam_fg.perception.images import encode_png, undistort
-
     img_cons = _connections(bag, reader, topics.image, IMAGE_TYPES)
     odo_cons = _connections(bag, reader, topics.odometry, ODOMETRY_TYPES)
     odo_type = str(odo_cons[0].msgtype)
@@ -526,33 +789,12 @@ def _read_open(
     if topics.camera_info is not None:
         cons = _connections(bag, reader, topics.camera_info, (CAMERA_INFO_TYPE,))
         info = _read_camera_info(bag, reader, topics.camera_info, cons)
-    dist_nonzero = info is not None and bool(np.any(info.dist != 0.0))
-    if info is not None and dist_nonzero and info.model not in UNDISTORT_MODELS:
-        raise FormatError(
-            bag,
-            f"topic {topics.camera_info}: distortion model {info.model!r} with non-zero D is "
-            f"not supported (the importer undistorts {' and '.join(UNDISTORT_MODELS)})",
-        )
-
-    stop = None
-    if p.max_seconds is not None:
-        stop = int(reader.start_time) + round(p.max_seconds * 1e9)
-    report: dict[str, Any] = {}
-    img_dir = image_root / p.robot / "images"
-    img_t: list[int] = []
-    img_rel: list[str] = []
-    img_index: list[int] = []
-    img_shape: tuple[int, ...] | None = None
-    odo_t: list[int] = []
-    odo_index: list[int] = []
-    odo_vals: list[tuple[float, float, float]] = []
-    bag_time = {topics.image: 0, topics.odometry: 0}
-    counters = {topics.image: 0, topics.odometry: 0}
-    tilt_max = 0.0
-    encodings: set[str] = set()
-    gt_t: list[int] = []
-    gt_index: list[int] = []
-    gt_vals: list[tuple[float, float, float]] = []
+        if info.distorted and info.model not in UNDISTORT_MODELS:
+            raise FormatError(
+                bag,
+                f"topic {topics.camera_info}: distortion model {info.model!r} with non-zero D "
+                f"is not supported (the importer undistorts {' and '.join(UNDISTORT_MODELS)})",
+            )
     gt_cons: list[Any] = []
     if topics.groundtruth is not None:
         if topics.groundtruth in (topics.image, topics.odometry):
@@ -560,103 +802,23 @@ def _read_open(
                 f"--groundtruth-topic {topics.groundtruth}: is also the image or odometry topic"
             )
         gt_cons = _connections(bag, reader, topics.groundtruth, GROUNDTRUTH_TYPES)
-        bag_time[topics.groundtruth] = 0
-        counters[topics.groundtruth] = 0
-    cons = img_cons + odo_cons + gt_cons
-    with _damaged(bag, f"topics {', '.join(sorted(counters))}"):
-        for con, t_bag, raw in reader.messages(connections=cons, stop=stop):
-            topic = str(con.topic)
-            index = counters[topic]
-            counters[topic] += 1
-            msg = reader.deserialize(raw, con.msgtype)
-            t, fallback = _stamp_ns(msg, int(t_bag))
-            bag_time[topic] += int(fallback)
-            if topic == topics.image:
-                if con.msgtype == "sensor_msgs/msg/Image":
-                    img = _raw_pixels(bag, topic, index, msg)
-                    encodings.add(str(msg.encoding))
-                else:
-                    img = _compressed_pixels(bag, topic, index, msg)
-                    encodings.add(str(msg.format))
-                if img_shape is None:
-                    img_shape = img.shape
-                elif img.shape != img_shape:
-                    raise FormatError(
-                        bag,
-                        f"topic {topic}: message {index}: image of shape {img.shape}, the first "
-                        f"was {img_shape} (one camera has one image size)",
-                    )
-                if info is not None and dist_nonzero:
-                    img = undistort(img, info.k, info.dist)
-                rel = f"images/{len(img_rel):06d}.png"
-                atomic_write_bytes(img_dir / f"{len(img_rel):06d}.png", encode_png(img))
-                img_t.append(t)
-                img_rel.append(rel)
-                img_index.append(index)
-            elif topic == topics.odometry and joints:
-                names = [str(n) for n in msg.name]
-                pos = np.asarray(msg.position, dtype=np.float64).reshape(-1)
-                vals: list[float] = []
-                for joint in (p.right_joint, p.left_joint):
-                    if joint not in names:
-                        raise FormatError(
-                            bag,
-                            f"topic {topic}: message {index}: no joint {joint!r} (it has "
-                            f"{', '.join(names[:8]) or 'none'})",
-                        )
-                    j = names.index(joint)
-                    if j >= pos.size:
-                        raise FormatError(
-                            bag, f"topic {topic}: message {index}: joint {joint!r} has no position"
-                        )
-                    vals.append(float(pos[j]))
-                _finite(bag, topic, index, right=vals[0], left=vals[1])
-                odo_t.append(t)
-                odo_index.append(index)
-                odo_vals.append((vals[0], vals[1], 0.0))
-            elif topic == topics.odometry:
-                x, y, yaw, tilt = _planar_pose(bag, topic, index, msg.pose.pose, "pose.pose")
-                tilt_max = max(tilt_max, tilt)
-                odo_t.append(t)
-                odo_index.append(index)
-                odo_vals.append((x, y, yaw))
-            else:
-                is_odo = con.msgtype == "nav_msgs/msg/Odometry"
-                pose_msg = msg.pose.pose if is_odo else msg.pose
-                x, y, yaw, _tilt = _planar_pose(
-                    bag, topic, index, pose_msg, "pose.pose" if is_odo else "pose"
-                )
-                gt_t.append(t)
-                gt_index.append(index)
-                gt_vals.append((x, y, yaw))
-    if not img_t:
-        raise FormatError(bag, f"topic {topics.image}: no messages in the import window")
-    if not odo_t:
-        raise FormatError(bag, f"topic {topics.odometry}: no messages in the import window")
-
-    # images: sorted by stamp, one per time
-    it = np.asarray(img_t, dtype=np.int64)
-    order = _order(bag, topics.image, it, report)
-    it = it[order]
-    rel_sorted = tuple(img_rel[int(i)] for i in order)
-    if it.size > 1 and np.any(np.diff(it) == 0):
-        i = int(np.flatnonzero(np.diff(it) == 0)[0])
-        raise FormatError(
+    stop = None
+    if p.max_seconds is not None:
+        stop = int(reader.start_time) + round(p.max_seconds * 1e9)
+    names = [topics.image, topics.odometry] + ([topics.groundtruth] if gt_cons else [])
+    with _damaged(bag, f"topics {', '.join(str(n) for n in names)}"):
+        streams = _read_messages(
             bag,
-            f"topic {topics.image}: messages {img_index[int(order[i])]} and "
-            f"{img_index[int(order[i + 1])]} have the same stamp {int(it[i])} ns (one image "
-            "per time)",
+            reader,
+            topics,
+            img_cons + odo_cons + gt_cons,
+            image_root / p.robot / "images",
+            info,
+            (str(p.right_joint), str(p.left_joint)) if joints else None,
+            stop,
         )
 
-    # odometry
-    ot, ovals, oidx = _odometry_values(
-        bag,
-        topics.odometry,
-        np.asarray(odo_t, dtype=np.int64),
-        np.asarray(odo_index, dtype=np.int64),
-        np.asarray(odo_vals, dtype=np.float64).reshape(-1, 3),
-        report,
-    )
+    report: dict[str, Any] = {}
     meta: dict[str, str] = {
         "source": "ROS bag",
         "bag": str(bag),
@@ -664,95 +826,15 @@ def _read_open(
         "odometry_topic": topics.odometry,
         "times": "header stamps (the bag's receive time where a stamp is zero)",
     }
-    if joints:
-        odometry = OdometryStream(t_ns=ot, kind="wheel_angles", values=ovals[:, :2].copy())
-        assert p.wheels is not None
-        wheels = p.wheels
-        meta["odometry"] = (
-            f"JointState positions of {p.right_joint} (right) and {p.left_joint} (left), rad"
-        )
-        report["odometry"] = {"kind": "wheel_angles", "messages": int(ot.size)}
-    else:
-        start = [float(v) for v in ovals[0]]
-        pose = se2.between(np.broadcast_to(np.asarray(start), ovals.shape), ovals)
-        values, lateral = velocity_from_poses(ot, pose)
-        _check_speeds(bag, topics.odometry, values, oidx)
-        odometry = OdometryStream(t_ns=ot, kind="velocity", values=values)
-        wheels = p.wheels if p.wheels is not None else NOMINAL_WHEELS
-        lat = float(np.abs(lateral).max()) if lateral.size else 0.0
-        meta["odometry"] = (
-            "Odometry poses in the frame of the first one, differenced into arcs, as velocity "
-            "samples (v, omega) held until the next message; the lateral motion is dropped "
-            f"(largest {lat:.3g} m per message); roll and pitch dropped (largest tilt "
-            f"{math.degrees(tilt_max):.3g} deg)"
-        )
-        meta["odometry_start"] = (
-            f"the first Odometry pose (x, y, yaw) = ({start[0]!r}, {start[1]!r}, {start[2]!r}) "
-            "in the bag's odometry frame is this dataset's origin"
-        )
-        report["odometry"] = {
-            "kind": "velocity",
-            "messages": int(ot.size),
-            "largest_lateral_m": lat,
-            "largest_tilt_deg": math.degrees(tilt_max),
-            "first_pose_xyt": start,
-        }
-
+    images = _image_index(bag, topics.image, streams, report)
+    odometry, wheels = _odometry(bag, topics.odometry, streams, p, joints, meta, report)
     groundtruth = None
     if topics.groundtruth is not None:
-        if not gt_t:
-            raise FormatError(bag, f"topic {topics.groundtruth}: no messages in the import window")
-        gtt, gvals, _gidx = _odometry_values(
-            bag,
-            topics.groundtruth,
-            np.asarray(gt_t, dtype=np.int64),
-            np.asarray(gt_index, dtype=np.int64),
-            np.asarray(gt_vals, dtype=np.float64).reshape(-1, 3),
-            report,
-            min_rows=1,
+        groundtruth = _groundtruth(
+            bag, topics.groundtruth, str(gt_cons[0].msgtype), streams, meta, report
         )
-        groundtruth = Trajectory(t_ns=gtt, pose_xyt=gvals)
-        meta["groundtruth"] = (
-            f"{gt_cons[0].msgtype} poses on {topics.groundtruth} (x, y and the yaw of the "
-            "quaternion), in that topic's frame"
-        )
-        report["groundtruth"] = {"messages": int(gtt.size), "type": str(gt_cons[0].msgtype)}
-
-    assert img_shape is not None
-    h, w = int(img_shape[0]), int(img_shape[1])
-    if info is not None:
-        if (info.width_px, info.height_px) not in ((0, 0), (w, h)):
-            raise FormatError(
-                bag,
-                f"topic {topics.camera_info}: CameraInfo says {info.width_px}x{info.height_px}, "
-                f"the images on {topics.image} are {w}x{h}",
-            )
-        fx, fy, cx, cy = (float(info.k[0, 0]), float(info.k[1, 1]), info.k[0, 2], info.k[1, 2])
-        meta["camera"] = f"CameraInfo on {topics.camera_info} (K; image size {w}x{h})"
-    else:
-        assert p.intrinsics is not None
-        fx, fy, cx, cy = p.intrinsics
-        meta["camera"] = f"given intrinsics (no CameraInfo); image size {w}x{h} from the images"
-    try:
-        camera = PinholeCamera(
-            fx_px=float(fx),
-            fy_px=float(fy),
-            cx_px=float(cx),
-            cy_px=float(cy),
-            width_px=w,
-            height_px=h,
-            min_depth_m=p.min_depth_m,
-            max_depth_m=p.max_depth_m,
-        )
-    except ConfigError as exc:
-        where = f"topic {topics.camera_info}: " if topics.camera_info else ""
-        raise FormatError(bag, f"{where}impossible intrinsics: {exc}") from None
-    if dist_nonzero:
-        assert info is not None
-        meta["undistorted"] = (
-            f"the images were undistorted with CameraInfo's {info.model} D = "
-            f"{[float(v) for v in info.dist]} (OpenCV), keeping K as the camera matrix"
-        )
+    assert streams.image_shape is not None
+    camera = _camera(bag, topics, info, streams.image_shape, p, meta)
     meta["mount"] = (
         f"camera {p.mount.forward_m} m ahead of the axle, {p.mount.height_m} m above the floor "
         "(given, not read from the bag)"
@@ -765,17 +847,18 @@ def _read_open(
         calibration=RobotCalibration(camera=camera, mount=p.mount, wheels=wheels),
         odometry=odometry,
         groundtruth=groundtruth,
-        images=ImageIndex(t_ns=it, relpath=rel_sorted),
+        images=images,
     )
+    it, ot = images.t_ns, odometry.t_ns
     report.update(
         {
             "bag": str(bag),
             "images": {
                 "messages": int(it.size),
                 "type": str(img_cons[0].msgtype),
-                "encodings": sorted(encodings),
-                "size_px": [w, h],
-                "undistorted": dist_nonzero,
+                "encodings": sorted(streams.encodings),
+                "size_px": [camera.width_px, camera.height_px],
+                "undistorted": info is not None and info.distorted,
             },
             "camera": {
                 "fx_px": camera.fx_px,
@@ -784,7 +867,7 @@ def _read_open(
                 "cy_px": camera.cy_px,
                 "from": "camera_info" if info is not None else "arguments",
             },
-            "stamps_from_bag_time": {k: int(v) for k, v in bag_time.items() if v},
+            "stamps_from_bag_time": dict(streams.from_bag_time),
             "span_s": float(max(it[-1], ot[-1]) - min(it[0], ot[0])) * 1e-9,
         }
     )
