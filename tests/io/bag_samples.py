@@ -225,6 +225,7 @@ def write_sample_bag(
     nan_odometry_at: int | None = None,
     groundtruth: bool = False,
     zero_joint_stamps: bool = False,
+    zero_joint_stamp_at: int | None = None,
     jump_odometry_at: int | None = None,
     seed: int = 0,
 ) -> BagTruth:
@@ -246,6 +247,7 @@ def write_sample_bag(
         nan_odometry_at: put NaN in the x of this odometry message (bag order).
         groundtruth: write PoseStamped groundtruth (``MAP_T_ODOM`` times the Odometry poses).
         zero_joint_stamps: leave the JointStates' header stamps zero (some drivers do).
+        zero_joint_stamp_at: leave only this JointState's stamp zero.
         jump_odometry_at: move the Odometry poses 5 m ahead from this message on (a jump).
         seed: seed of the images.
     """
@@ -286,7 +288,7 @@ def write_sample_bag(
         if jump_odometry_at is not None and i >= jump_odometry_at:
             pose[:2] += 5.0 * np.array([math.cos(pose[2]), math.sin(pose[2])])
         odo_msgs.append(m.odometry(int(t), i, pose))
-        t_joint = 0 if zero_joint_stamps else int(t)
+        t_joint = 0 if zero_joint_stamps or zero_joint_stamp_at == i else int(t)
         events.append((int(t) + LATENCY_NS, JOINT_TOPIC, m.joints(t_joint, i, *wheels[i])))
         if groundtruth:
             events.append(

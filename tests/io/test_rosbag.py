@@ -378,6 +378,11 @@ def test_zero_stamps_fall_back_to_the_bag_time(tmp_path: Path) -> None:
     np.testing.assert_array_equal(robot.odometry.t_ns, truth.odom_t_ns + LATENCY_NS)
     assert robot.images is not None
     np.testing.assert_array_equal(robot.images.t_ns, truth.image_t_ns)
+    # one unset stamp among set ones is refused, naming the message
+    bag2 = tmp_path / "one.bag"
+    write_sample_bag(bag2, fmt="ros1", zero_joint_stamp_at=3)
+    with pytest.raises(FormatError, match=f"topic {JOINT_TOPIC}: message 3 has a zero"):
+        import_bag(bag2, tmp_path / "ds2", topics, params)
 
 
 def test_odometry_jump_is_refused_naming_the_two_messages(tmp_path: Path) -> None:

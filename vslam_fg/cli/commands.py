@@ -615,7 +615,11 @@ def import_bag(args: argparse.Namespace) -> int:
     if (wheels_given[0] is None) != (wheels_given[1] is None):
         raise ConfigError("give both --wheel-radius and --axle-length, or neither")
     wheels = (
-        WheelParams(wheel_radius_m=args.wheel_radius, axle_length_m=args.axle_length)
+        WheelParams(
+            wheel_radius_m=args.wheel_radius,
+            axle_length_m=args.axle_length,
+            ticks_per_rev=int(args.ticks_per_rev),
+        )
         if args.wheel_radius is not None
         else None
     )

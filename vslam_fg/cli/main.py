@@ -565,6 +565,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--wheel-radius", type=positive, default=None, help="metres (JointState)")
     p.add_argument("--axle-length", type=positive, default=None, help="metres (JointState)")
     p.add_argument(
+        "--ticks-per-rev",
+        type=nonneg_int,
+        default=0,
+        help="encoder ticks per wheel turn (JointState; default 0: unquantised)",
+    )
+    p.add_argument(
         "--camera-forward",
         type=finite,
         default=0.0,

@@ -8,8 +8,10 @@ calibration and one odometry topic, writes the images as PNG files and returns a
 
 Mapping onto the records (frames as in DESIGN.md):
 
-* **Times.** Each message's ``header.stamp`` (integer ns); a zero stamp (unset) is replaced
-  by the bag's receive time of that message, and the report counts such messages. A topic
+* **Times.** Each message's ``header.stamp`` (integer ns). A topic whose stamps are all zero
+  (unset: some drivers never stamp) takes the bag's receive times instead, with a warning and
+  a count in the report; zero stamps before the first set one are time 0 (a simulation clock
+  starts there), and a zero stamp after a set one is refused. A topic
   whose stamps are out of order is sorted by stamp (stable), with a warning and a count in
   the report. Two images at one stamp are refused; two odometry messages at one stamp are
   dropped as one when they agree and refused when they differ.
@@ -239,13 +241,10 @@ def _finite(bag: Path, topic: str, index: int, **values: float) -> None:
             )
 
 
-def _stamp_ns(msg: Any, bag_t_ns: int) -> tuple[int, bool]:
-    """Return the message's header stamp in ns, or the bag time when it is zero (and True)."""
+def _stamp_ns(msg: Any) -> int:
+    """Return the message's header stamp in integer ns."""
     stamp = msg.header.stamp
-    t = int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
-    if t == 0:
-        return int(bag_t_ns), True
-    return t, False
+    return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
 
 
 def yaw_from_quaternion(x: float, y: float, z: float, w: float) -> tuple[float, float]:
@@ -519,24 +518,63 @@ class _Samples:
     """One topic's samples as read, in the bag's order: stamps, message indices, values."""
 
     t_ns: list[int] = field(default_factory=list)
+    bag_t_ns: list[int] = field(default_factory=list)
     index: list[int] = field(default_factory=list)
     values: list[tuple[float, ...]] = field(default_factory=list)
 
-    def add(self, t_ns: int, index: int, *values: float) -> None:
-        """Append one message's sample."""
+    def add(self, t_ns: int, bag_t_ns: int, index: int, *values: float) -> None:
+        """Append one message's sample: its header stamp, its bag time, its index, values."""
         self.t_ns.append(t_ns)
+        self.bag_t_ns.append(bag_t_ns)
         self.index.append(index)
         self.values.append(values)
 
-    def arrays(self, width: int) -> tuple[IntArray, IntArray, FloatArray]:
-        """Return (N,) stamps, (N,) message indices and (N, width) values."""
+    def arrays(
+        self, bag: Path, topic: str, width: int, report: dict[str, Any]
+    ) -> tuple[IntArray, IntArray, FloatArray]:
+        """Return (N,) times (:func:`_times`), (N,) message indices and (N, width) values."""
         n = len(self.t_ns)
         vals = np.asarray(self.values, dtype=np.float64) if width else np.zeros((n, 0))
-        return (
+        index = np.asarray(self.index, dtype=np.int64)
+        t = _times(
+            bag,
+            topic,
             np.asarray(self.t_ns, dtype=np.int64),
-            np.asarray(self.index, dtype=np.int64),
-            vals.reshape(n, width),
+            np.asarray(self.bag_t_ns, dtype=np.int64),
+            index,
+            report,
         )
+        return t, index, vals.reshape(n, width)
+
+
+def _times(
+    bag: Path,
+    topic: str,
+    stamp_ns: IntArray,
+    bag_t_ns: IntArray,
+    index: IntArray,
+    report: dict[str, Any],
+) -> IntArray:
+    """A topic's times: its header stamps, or its bag times when every stamp is zero (unset).
+
+    Zero stamps before the first set one are kept as time 0 (a simulation clock starts
+    there); a zero stamp after a set one is refused.
+    """
+    zero = stamp_ns == 0
+    if stamp_ns.size and bool(zero.all()):
+        log.warning("%s: topic %s: every header stamp is zero; using the bag time", bag, topic)
+        report.setdefault("stamps_from_bag_time", {})[topic] = int(stamp_ns.size)
+        return bag_t_ns
+    first_set = int(np.argmax(~zero)) if stamp_ns.size else 0
+    late = np.flatnonzero(zero[first_set:])
+    if late.size:
+        i = first_set + int(late[0])
+        raise FormatError(
+            bag,
+            f"topic {topic}: message {int(index[i])} has a zero (unset) header stamp after set "
+            "ones (a topic's stamps must be all set, or all zero to use the bag time)",
+        )
+    return stamp_ns
 
 
 @dataclass
@@ -550,7 +588,6 @@ class _Streams:
     image_shape: tuple[int, ...] | None = None
     encodings: set[str] = field(default_factory=set)
     tilt_max_rad: float = 0.0
-    from_bag_time: dict[str, int] = field(default_factory=dict)
 
 
 def _image(bag: Path, topic: str, index: int, msgtype: str, msg: Any) -> tuple[U8Array, str]:
@@ -605,9 +642,7 @@ def _read_messages(
         index = counters.get(topic, 0)
         counters[topic] = index + 1
         msg = reader.deserialize(raw, con.msgtype)
-        t, fallback = _stamp_ns(msg, int(t_bag))
-        if fallback:
-            out.from_bag_time[topic] = out.from_bag_time.get(topic, 0) + 1
+        t, tb = _stamp_ns(msg), int(t_bag)
         if topic == topics.image:
             img, encoding = _image(bag, topic, index, str(con.msgtype), msg)
             out.encodings.add(encoding)
@@ -624,25 +659,25 @@ def _read_messages(
             name = f"{len(out.relpath):06d}.png"
             atomic_write_bytes(image_dir / name, encode_png(img))
             out.relpath.append(f"images/{name}")
-            out.images.add(t, index)
+            out.images.add(t, tb, index)
         elif topic == topics.odometry and joints is not None:
-            out.odometry.add(t, index, *_wheel_angles(bag, topic, index, msg, joints), 0.0)
+            out.odometry.add(t, tb, index, *_wheel_angles(bag, topic, index, msg, joints), 0.0)
         elif topic == topics.odometry:
             x, y, yaw, tilt = _planar_pose(bag, topic, index, msg.pose.pose, "pose.pose")
             out.tilt_max_rad = max(out.tilt_max_rad, tilt)
-            out.odometry.add(t, index, x, y, yaw)
+            out.odometry.add(t, tb, index, x, y, yaw)
         else:
             is_odo = con.msgtype == "nav_msgs/msg/Odometry"
             pose_msg = msg.pose.pose if is_odo else msg.pose
             field_name = "pose.pose" if is_odo else "pose"
             x, y, yaw, _tilt = _planar_pose(bag, topic, index, pose_msg, field_name)
-            out.groundtruth.add(t, index, x, y, yaw)
+            out.groundtruth.add(t, tb, index, x, y, yaw)
     return out
 
 
 def _image_index(bag: Path, topic: str, streams: _Streams, report: dict[str, Any]) -> ImageIndex:
     """The images sorted by stamp; two images at one stamp are refused."""
-    t_ns, index, _ = streams.images.arrays(0)
+    t_ns, index, _ = streams.images.arrays(bag, topic, 0, report)
     if t_ns.size == 0:
         raise FormatError(bag, f"topic {topic}: no messages in the import window")
     order = _order(bag, topic, t_ns, report)
@@ -667,7 +702,7 @@ def _odometry(
     report: dict[str, Any],
 ) -> tuple[OdometryStream, WheelParams]:
     """The odometry stream (velocity from Odometry poses, or wheel angles) and the wheels."""
-    t_ns, index, vals = streams.odometry.arrays(3)
+    t_ns, index, vals = streams.odometry.arrays(bag, topic, 3, report)
     if t_ns.size == 0:
         raise FormatError(bag, f"topic {topic}: no messages in the import window")
     ot, ovals, oidx = _odometry_values(bag, topic, t_ns, index, vals, report)
@@ -713,7 +748,7 @@ def _groundtruth(
     meta: dict[str, str],
     report: dict[str, Any],
 ) -> Trajectory:
-    t_ns, index, vals = streams.groundtruth.arrays(3)
+    t_ns, index, vals = streams.groundtruth.arrays(bag, topic, 3, report)
     if t_ns.size == 0:
         raise FormatError(bag, f"topic {topic}: no messages in the import window")
     gt, gvals, _ = _odometry_values(bag, topic, t_ns, index, vals, report, min_rows=1)
@@ -818,13 +853,13 @@ def _read_open(
             stop,
         )
 
-    report: dict[str, Any] = {}
+    report: dict[str, Any] = {"stamps_from_bag_time": {}}
     meta: dict[str, str] = {
         "source": "ROS bag",
         "bag": str(bag),
         "image_topic": topics.image,
         "odometry_topic": topics.odometry,
-        "times": "header stamps (the bag's receive time where a stamp is zero)",
+        "times": "header stamps (the bag's receive time for a topic whose stamps are all zero)",
     }
     images = _image_index(bag, topics.image, streams, report)
     odometry, wheels = _odometry(bag, topics.odometry, streams, p, joints, meta, report)
@@ -867,7 +902,6 @@ def _read_open(
                 "cy_px": camera.cy_px,
                 "from": "camera_info" if info is not None else "arguments",
             },
-            "stamps_from_bag_time": dict(streams.from_bag_time),
             "span_s": float(max(it[-1], ot[-1]) - min(it[0], ot[0])) * 1e-9,
         }
     )
