@@ -2,17 +2,27 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
 import numpy as np
 import pytest
-from bag_samples import GROUNDTRUTH_TOPIC, IMAGE_TOPIC, INFO_TOPIC, ODOM_TOPIC, write_sample_bag
+from bag_samples import (
+    GROUNDTRUTH_TOPIC,
+    IMAGE_TOPIC,
+    INFO_TOPIC,
+    ODOM_TOPIC,
+    write_dataset_bag,
+    write_sample_bag,
+)
 
 from vslam_fg.cli.main import main
 from vslam_fg.geometry import se2
 from vslam_fg.io.dataset import read_dataset
 from vslam_fg.io.tum import read_tum
+from vslam_fg.jobs.simulate import simulate_and_write
+from vslam_fg.sim.scenario import load_scenario
 
 #: the dead-reckoning replay of an imported Odometry topic against the Odometry poses, m and
 #: rad (the TUM file holds repr floats: the only error is the integration's rounding)
@@ -94,3 +104,35 @@ def test_import_bag_with_groundtruth_scores_dead_reckoning_at_zero_error(
     assert main([*replay, "--no-plots", "--no-progress", "--out", str(rep)]) == 0
     summary = json.loads(capsys.readouterr().out)["summary"]["dead_reckoning"]
     assert summary["online_ate_raw_rmse_m"] < REPLAY_TOL
+
+
+def test_a_simulated_drive_through_a_bag_replays_byte_identically(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """Simulated arena (rendered images) -> MCAP bag -> import-bag -> iSAM2 on the images.
+
+    The images, wheel angles, calibration and groundtruth survive the bag, so the online and
+    smoothed iSAM2 trajectories (and dead reckoning) are the same bytes as from the original.
+    """
+    sc = dataclasses.replace(load_scenario("arena"), max_duration_s=4.0)
+    sim = tmp_path / "sim"
+    simulate_and_write(sc, 2, 1, sim)
+    bag = tmp_path / "bag"
+    write_dataset_bag(sim, "robot0", bag, fmt="mcap")
+    ds = tmp_path / "imported"
+    argv = ["import-bag", str(bag), "--image-topic", "/cam/image", "--camera-info-topic"]
+    argv += ["/cam/info", "--odom-topic", "/joints", "--left-joint", "wl", "--right-joint", "wr"]
+    argv += ["--wheel-radius", "0.04125", "--axle-length", "0.3", "--ticks-per-rev", "23400"]
+    argv += ["--camera-forward", "0.1", "--camera-height", "0.3", "--groundtruth-topic"]
+    argv += ["/truth", "--robot", "robot0", "--out", str(ds)]
+    assert main(argv) == 0
+    capsys.readouterr()
+    outs = {}
+    for name, folder in (("sim", sim), ("bag", ds)):
+        outs[name] = tmp_path / f"rep_{name}"
+        replay = ["replay", str(folder), "--frontend", "images", "--estimator"]
+        replay += ["dead_reckoning,isam2", "--no-plots", "--no-progress", "--out", str(outs[name])]
+        assert main(replay) == 0
+    capsys.readouterr()
+    for rel in ("isam2/robot0.tum", "isam2/robot0_smoothed.tum", "dead_reckoning/robot0.tum"):
+        assert (outs["bag"] / rel).read_bytes() == (outs["sim"] / rel).read_bytes(), rel

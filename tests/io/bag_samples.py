@@ -102,7 +102,7 @@ def _quaternion_z(yaw: float) -> tuple[float, float, float, float]:
     return 0.0, 0.0, math.sin(yaw / 2.0), math.cos(yaw / 2.0)
 
 
-class _Msgs:
+class Messages:
     """Builds messages of one type store (ROS 1 headers have ``seq``, CameraInfo ``K``)."""
 
     def __init__(self, ros1: bool) -> None:
@@ -256,7 +256,7 @@ def write_sample_bag(
     from rosbags.rosbag2 import Writer as Writer2
 
     ros1 = fmt == "ros1"
-    m = _Msgs(ros1)
+    m = Messages(ros1)
     colour = image in ("bgr8", "rgb8", "jpeg")
     imgs = frames(n_images, seed, colour)
     img_dt = 100_000_000
@@ -342,3 +342,66 @@ def write_sample_bag(
         start_xyt=np.asarray(start, dtype=np.float64),
         groundtruth_xyt=gt,
     )
+
+
+def write_dataset_bag(folder: Path, robot: str, path: Path, *, fmt: BagFormat = "mcap") -> int:
+    """Write one robot of a dataset folder as a bag; return the number of messages.
+
+    Topics: ``/cam/image`` (Image, mono8 or bgr8 from the PNGs), ``/cam/info`` (CameraInfo,
+    no distortion), ``/joints`` (JointState ``wl``/``wr``, the wheel_angles odometry) and
+    ``/truth`` (PoseStamped groundtruth); each message recorded 1 ms after its stamp.
+    """
+    import cv2
+    from rosbags.rosbag1 import Writer as Writer1
+    from rosbags.rosbag2 import StoragePlugin
+    from rosbags.rosbag2 import Writer as Writer2
+
+    from vslam_fg.io.dataset import read_dataset
+
+    r = read_dataset(folder).robots[robot]
+    cam = r.calibration.camera
+    assert cam is not None and r.images is not None and r.groundtruth is not None
+    assert r.odometry.kind == "wheel_angles"
+    m = Messages(fmt == "ros1")
+    events: list[tuple[int, str, Any]] = []
+    k = np.array([cam.fx_px, 0, cam.cx_px, 0, cam.fy_px, cam.cy_px, 0, 0, 1.0])
+    for i, (t, rel) in enumerate(zip(r.images.t_ns.tolist(), r.images.relpath, strict=True)):
+        img = cv2.imread(str(Path(folder) / robot / rel), cv2.IMREAD_UNCHANGED)
+        kind: ImageKind = "mono8" if img.ndim == 2 else "bgr8"
+        events.append((t, "/cam/image", m.image(t, i, img, kind)))
+        info = m.camera_info(t, i, [0.0] * 5)
+        setattr(info, "K" if m.ros1 else "k", k)
+        info.width, info.height = cam.width_px, cam.height_px
+        events.append((t, "/cam/info", info))
+    for i, (t, (wr, wl)) in enumerate(
+        zip(r.odometry.t_ns.tolist(), r.odometry.values, strict=True)
+    ):
+        js = m.joints(t, i, float(wr), float(wl))
+        js.name = ["caster", "wl", "wr"]
+        events.append((t, "/joints", js))
+    for i, (t, pose) in enumerate(
+        zip(r.groundtruth.t_ns.tolist(), r.groundtruth.pose_xyt, strict=True)
+    ):
+        events.append((t, "/truth", m.pose_stamped(t, i, pose)))
+    events.sort(key=lambda e: e[0])
+    types = {
+        "/cam/image": "sensor_msgs/msg/Image",
+        "/cam/info": "sensor_msgs/msg/CameraInfo",
+        "/joints": "sensor_msgs/msg/JointState",
+        "/truth": "geometry_msgs/msg/PoseStamped",
+    }
+    if fmt == "ros1":
+        writer: Any = Writer1(path)
+    else:
+        plugin = StoragePlugin.MCAP if fmt == "mcap" else StoragePlugin.SQLITE3
+        writer = Writer2(path, version=9, storage_plugin=plugin)
+    writer.open()
+    try:
+        cons = {
+            topic: writer.add_connection(topic, typ, typestore=m.ts) for topic, typ in types.items()
+        }
+        for t, topic, msg in events:
+            writer.write(cons[topic], t + 1_000_000, m.serialize(msg))
+    finally:
+        writer.close()
+    return len(events)
