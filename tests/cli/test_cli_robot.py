@@ -37,6 +37,9 @@ POS_TOL_M = 0.04
 HEAD_TOL_DEG = 2.0
 #: one control period of the office robot (100 Hz odometry), ms
 CONTROL_PERIOD_MS = 10.0
+#: the driver's reply timeout and retries (KoalaLinkParams.timeout_s, .retries)
+REPLY_TIMEOUT_MS = 50.0
+RETRIES = 2
 #: the replayed heading goes through a TUM quaternion (rounding ~1e-16)
 HEADING_ROUND_TRIP_RAD = 1e-12
 #: a fault after this many requests (2 per tick: about 1 s into the drive)
@@ -169,6 +172,17 @@ def test_fault_stops_the_robot_and_keeps_the_drive(
         assert doc["fault"]["motors_stop_acknowledged"]
         assert (stop["left"], stop["right"]) == (0, 0)
         assert 0 <= stop["after_fault_ms"] <= CONTROL_PERIOD_MS
+        # from the fault's first request: a garbled reply comes back at once; a robot that
+        # stopped answering but still listens (stall) is stopped at the first reply timeout
+        # (stop_on_timeout), not after every retry; when every line is lost (drop), the stops
+        # are lost too, until the driver gives up after its retries
+        hit = emu["first_zero_after_fault_hit_ms"]
+        limit = {
+            "garble": CONTROL_PERIOD_MS,
+            "stall": REPLY_TIMEOUT_MS + CONTROL_PERIOD_MS,
+            "drop": (RETRIES + 1) * REPLY_TIMEOUT_MS + CONTROL_PERIOD_MS,
+        }[kind]
+        assert hit is not None and 0 <= hit <= limit
         assert doc["link"]["retries"] >= 2
     # the drive up to the fault is a complete dataset, and it replays
     drive = out / "drive"

@@ -150,6 +150,55 @@ def test_stall_times_out_after_bounded_retries_and_stops(emu: KoalaEmulator) -> 
     assert t_zero is not None and (t_zero - t_err) * 1e-9 <= CONTROL_PERIOD_S
 
 
+@pytest.mark.parametrize("stop_on_timeout", [True, False])
+def test_a_stalled_robot_is_stopped_one_reply_timeout_after_the_fault(
+    stop_on_timeout: bool, emu: KoalaEmulator
+) -> None:
+    """``stop_on_timeout``: zero speeds go out at the first reply timeout and the retries of
+    a speed command ask for zero, so a robot that stopped answering (it still listens) stops
+    one timeout after the fault; without it, it keeps driving until the driver gives up."""
+    link = dataclasses.replace(LINK, stop_on_timeout=stop_on_timeout, watchdog=False)
+    with pytest.raises(DeviceTimeout), _open(emu, link) as drv:
+        drv.set_velocity(0.2, 0.0)
+        emu.inject(Fault(kind="stall", count=1000))
+        t_fault = time.monotonic_ns()
+        try:
+            drv.set_velocity(0.25, 0.0)
+        finally:
+            t_err = time.monotonic_ns()
+    cmds = [c for c in emu.speed_commands if t_fault <= c.t_ns <= t_err]
+    zeros = [c.t_ns for c in cmds if (c.left, c.right) == (0, 0)]
+    if stop_on_timeout:
+        assert zeros and (zeros[0] - t_fault) * 1e-9 <= TIMEOUT_S + SLACK_S
+        assert all((c.left, c.right) == (0, 0) for c in cmds if c.t_ns >= zeros[0])
+        assert drv.n_timeout_stops >= 1
+    else:
+        assert not zeros and cmds  # still driving when the driver gave up
+        assert drv.n_timeout_stops == 0
+
+
+@pytest.mark.parametrize("stop_on_timeout", [True, False])
+def test_one_lost_speed_command_stops_the_robot_until_the_next(
+    stop_on_timeout: bool, emu: KoalaEmulator
+) -> None:
+    """A single lost line: with ``stop_on_timeout`` the retry is a stop (the loop's next
+    command resumes); without it the retry drives on."""
+    link = dataclasses.replace(LINK, stop_on_timeout=stop_on_timeout, watchdog=False)
+    with _open(emu, link) as drv:
+        drv.set_velocity(0.2, 0.0)
+        emu.inject(Fault(kind="drop", count=1))
+        drv.set_velocity(0.25, 0.0)
+        last = emu.speed_commands[-1]
+        if stop_on_timeout:
+            assert (last.left, last.right) == (0, 0)
+            assert (drv.last_speeds.left, drv.last_speeds.right) == (0, 0)
+        else:
+            assert last.left > 0 and last.right > 0
+        drv.set_velocity(0.25, 0.0)  # the next tick drives again
+        last = emu.speed_commands[-1]
+        assert last.left > 0 and last.right > 0
+
+
 def test_slow_reply_within_the_timeout(emu: KoalaEmulator) -> None:
     with _open(emu) as drv:
         emu.inject(Fault(kind="slow", command="P", delay_s=TIMEOUT_S / 3))

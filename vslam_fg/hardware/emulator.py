@@ -332,6 +332,7 @@ class _ArmedFault:
 class _Stats:
     requests: int = 0
     faults: dict[str, int] = field(default_factory=dict)
+    first_fault_t_ns: int | None = None
 
 
 class KoalaEmulator:
@@ -433,6 +434,12 @@ class KoalaEmulator:
         """How many requests each fault kind hit."""
         with self._lock:
             return dict(self._stats.faults)
+
+    @property
+    def first_fault_t_ns(self) -> int | None:
+        """When the first injected fault hit a request (``time.monotonic_ns``), or None."""
+        with self._lock:
+            return self._stats.first_fault_t_ns
 
     def true_pose_xyt(self) -> FloatArray:
         """The current true ``world_T_robot`` (x_m, y_m, theta_rad)."""
@@ -563,6 +570,8 @@ class KoalaEmulator:
             self._faults = [a for a in self._faults if not a.spent]
             if fault is not None:
                 self._stats.faults[fault.kind] = self._stats.faults.get(fault.kind, 0) + 1
+                if self._stats.first_fault_t_ns is None:
+                    self._stats.first_fault_t_ns = time.monotonic_ns()
             if fault is not None and fault.kind == "disconnect":
                 pass
             elif fault is not None and fault.kind == "drop":

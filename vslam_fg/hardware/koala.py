@@ -16,7 +16,10 @@ Safety. ``with driver:`` connects (zero speeds first), and then:
 - SIGINT and SIGTERM send zero speeds before anything else, then raise KeyboardInterrupt and
   SystemExit(143) (or call the handler that was installed before); the handlers are installed
   only from the main thread and restored on exit;
-- leaving the block, normally or by any exception, sends zero speeds and closes the port.
+- leaving the block, normally or by any exception, sends zero speeds and closes the port;
+- a reply timeout while the wheels may turn writes zero speeds at once, and the retries of a
+  speed command ask for zero (``stop_on_timeout``): a robot that stops answering is stopped
+  one reply timeout after the fault; the control loop's next command resumes.
 
 A pulled cable is a one-line :class:`~vslam_fg.errors.DeviceError` naming the device; the
 driver cannot stop a robot it can no longer reach (only a watchdog in the robot could).
@@ -87,6 +90,11 @@ class KoalaLinkParams:
         handle_signals: stop the robot on SIGINT/SIGTERM inside ``with driver:``.
         jump_factor: a counter change larger than ``jump_factor`` times the largest
             possible one at ``max_speed_pulses`` (plus two speed periods) is re-read once.
+        stop_on_timeout: when a reply does not come within ``timeout_s`` while the wheels
+            may be turning, write zero speeds at once (without waiting for their reply),
+            then retry: a robot that stopped answering (a stall, a lost line) is stopped one
+            reply timeout after the fault, not after every retry. A transient loss costs a
+            short stop until the next speed command.
     """
 
     timeout_s: float = 0.05
@@ -96,6 +104,7 @@ class KoalaLinkParams:
     watchdog: bool = True
     handle_signals: bool = True
     jump_factor: float = 2.0
+    stop_on_timeout: bool = True
 
     def __post_init__(self) -> None:
         for name in ("timeout_s", "deadline_s", "jump_factor"):
@@ -234,6 +243,7 @@ class KoalaDriver:
         n_requests: requests sent (each attempt counts; the ``B`` markers after retries
             and the emergency stops do not).
         n_retries: resends after a timeout or a garbled reply.
+        n_timeout_stops: zero speeds written after a reply timeout (``stop_on_timeout``).
     """
 
     def __init__(
@@ -263,6 +273,7 @@ class KoalaDriver:
         self.round_trips_ns: collections.deque[int] = collections.deque(maxlen=100_000)
         self.n_requests = 0
         self.n_retries = 0
+        self.n_timeout_stops = 0
         self._fired_before = 0
 
     @classmethod
@@ -307,7 +318,7 @@ class KoalaDriver:
 
     @property
     def last_speeds(self) -> WheelSpeeds:
-        """The last speed command acknowledged by the robot."""
+        """The last speed command acknowledged by the robot (zero after a timeout stop)."""
         return self._last_speeds
 
     # ------------------------------------------------------------------ requests
@@ -346,6 +357,13 @@ class KoalaDriver:
                 if line is None:
                     problem = f"no reply within {self._link.timeout_s:g} s"
                     log.warning("%s: %s to %r", self.device, problem, line_out)
+                    if self._link.stop_on_timeout and self._may_turn(req):
+                        self._write_stop()
+                        if req.name == "set_speed":
+                            # in doubt, do not drive again: the retries ask for zero speeds;
+                            # the control loop's next command resumes if the link is back
+                            req = self._req("set_speed", 0, 0)
+                            line_out = encode_request(req, self._params.eol_bytes)
                     continue
                 try:
                     fields = decode(req, line)
@@ -365,6 +383,25 @@ class KoalaDriver:
             f"{self.device}: no valid reply to {req.letter} ({req.name}) after {attempts} "
             f"attempts; last: {problem}"
         )
+
+    def _may_turn(self, req: Request) -> bool:
+        """Whether the wheels may be turning: a non-zero speed is acknowledged or sent."""
+        moving = self._last_speeds.left != 0 or self._last_speeds.right != 0
+        return moving or (req.name == "set_speed" and any(a != 0 for a in req.args))
+
+    def _write_stop(self) -> None:
+        """Write zero speeds and do not wait (the lock is held; the reply is flushed later)."""
+        stop = encode_request(self._req("set_speed", 0, 0), self._params.eol_bytes)
+        try:
+            self._transport.write(stop)
+        except DeviceError:
+            self._disconnected = True
+            raise
+        self.n_timeout_stops += 1
+        self._last_speeds = WheelSpeeds(left=0, right=0)
+        if self._watchdog is not None:
+            self._watchdog.kick(armed=False)
+        log.warning("%s: zero speeds written after a reply timeout", self.device)
 
     def _drain_to_marker(self) -> None:
         """After a retry: send ``B`` and discard every line up to its reply.
@@ -556,7 +593,10 @@ class KoalaDriver:
         lim = self.units.max_speed_pulses
         left = max(-lim, min(lim, int(speeds.left)))
         right = max(-lim, min(lim, int(speeds.right)))
+        stops = self.n_timeout_stops
         self._transact(self._req("set_speed", left, right), decode_int_reply)
+        if self.n_timeout_stops != stops:  # acknowledged as zero speeds (see _transact)
+            left = right = 0
         self._last_speeds = WheelSpeeds(left=left, right=right, scale=speeds.scale)
         if self._watchdog is not None:
             self._watchdog.kick(armed=left != 0 or right != 0)

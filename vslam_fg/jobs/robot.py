@@ -116,8 +116,10 @@ def parse_port(text: str, dialect: DialectChoice = "auto") -> PortSpec:
 def parse_fault(text: str, *, retries: int) -> Fault:
     """Parse ``--fault KIND[@N]``: the fault starts after N requests (default 0).
 
-    The fault hits ``retries + 1`` requests in a row: enough to exhaust the driver's retries,
-    so that the run ends on it; the stop that follows goes through.
+    The fault hits enough requests in a row to exhaust the driver's retries, so that the run
+    ends on it, and the stop that follows goes through: ``retries + 1`` requests for a
+    garbled reply, one more for the kinds that time out (the first timeout while the wheels
+    turn also writes a stop, :attr:`~vslam_fg.hardware.koala.KoalaLinkParams.stop_on_timeout`).
 
     Raises:
         ConfigError: an unknown kind or a bad count.
@@ -132,7 +134,8 @@ def parse_fault(text: str, *, retries: int) -> Fault:
         n = -1
     if n < 0:
         raise ConfigError(f"--fault {text!r}: expected KIND@N with N an integer >= 0")
-    return Fault(kind=fk, after=n, count=retries + 1)
+    extra = 0 if fk in ("garble", "disconnect") else 1
+    return Fault(kind=fk, after=n, count=retries + 1 + extra)
 
 
 def koala_params(robot: RobotConfig, dialect: DialectChoice, baud: int | None) -> KoalaParams:
@@ -254,6 +257,10 @@ def _emulator_report(emu: KoalaEmulator, fault_t_ns: int | None) -> dict[str, An
         "speed_commands": len(cmds),
         "connected": emu.connected,
     }
+    t_hit = emu.first_fault_t_ns
+    if t_hit is not None:
+        zero = next((c for c in cmds if c.t_ns >= t_hit and (c.left, c.right) == (0, 0)), None)
+        rep["first_zero_after_fault_hit_ms"] = None if zero is None else (zero.t_ns - t_hit) * 1e-6
     if last is not None:
         rep["last_speed_command"] = {
             "left": last.left,
@@ -516,6 +523,7 @@ def _drive(
         "link": {
             "requests": driver.n_requests,
             "retries": driver.n_retries,
+            "timeout_stops": driver.n_timeout_stops,
             "watchdog_stops": driver.watchdog_fired,
             "round_trip_median_ms": float(np.median(rt)) if rt.size else None,
             "round_trip_p95_ms": float(np.percentile(rt, 95)) if rt.size else None,
