@@ -350,3 +350,107 @@ class TruthScorer:
             recall=ratio(n_rb, n_bad),
             bad_kept_rate=ratio(int((~rej & bad).sum()), n_kept),
         )
+
+
+@dataclass(frozen=True, kw_only=True)
+class ReIdScore:
+    """Re-identification against a map, scored with the renderer's landmark ids.
+
+    Counts are over (frame, landmark) pairs of the mapped landmarks drawn in view.
+
+    Attributes:
+        frames: frames scored.
+        frames_accepted: frames whose association was accepted.
+        in_view: mapped landmarks drawn in view.
+        detected: those with a keypoint on them (within the truth radius).
+        detected_accepted: those detected in frames whose association was accepted.
+        reidentified: those the accepted association gave to a keypoint on them.
+        accepted: accepted associations.
+        wrong: accepted associations whose keypoint is not on their landmark.
+    """
+
+    frames: int
+    frames_accepted: int
+    in_view: int
+    detected: int
+    detected_accepted: int
+    reidentified: int
+    accepted: int
+    wrong: int
+
+    @property
+    def rate_detected(self) -> float:
+        """Share of the detected mapped landmarks that were re-identified."""
+        return self.reidentified / self.detected if self.detected else math.nan
+
+    @property
+    def rate_accepted(self) -> float:
+        """Share of the detected mapped landmarks re-identified, in the accepted frames."""
+        return self.reidentified / self.detected_accepted if self.detected_accepted else math.nan
+
+    @property
+    def rate_in_view(self) -> float:
+        """Share of the mapped landmarks in view that were re-identified."""
+        return self.reidentified / self.in_view if self.in_view else math.nan
+
+    @property
+    def precision(self) -> float:
+        """Share of the accepted associations that are right."""
+        return 1.0 - self.wrong / self.accepted if self.accepted else math.nan
+
+
+class ReIdScorer:
+    """Accumulate :class:`ReIdScore` over frames.
+
+    Args:
+        mapped_id: (K,) the map's landmark ids (true ids: the scored map's ids are the
+            renderer's).
+    """
+
+    def __init__(self, mapped_id: IntArray) -> None:
+        self.mapped = np.unique(np.asarray(mapped_id, dtype=np.int64))
+        self._c = dict.fromkeys(
+            (
+                "frames",
+                "frames_accepted",
+                "in_view",
+                "detected",
+                "detected_accepted",
+                "reidentified",
+                "accepted",
+                "wrong",
+            ),
+            0,
+        )
+
+    def add(
+        self,
+        truth_id: IntArray,
+        visible_id: IntArray,
+        keypoint_index: IntArray,
+        landmark_id: IntArray,
+    ) -> None:
+        """Score one frame.
+
+        Args:
+            truth_id: (N,) landmark each keypoint lies on (-1: none).
+            visible_id: (L,) landmarks drawn in the frame.
+            keypoint_index: (A,) keypoints of the accepted associations.
+            landmark_id: (A,) their landmarks.
+        """
+        vis = np.intersect1d(np.asarray(visible_id, np.int64), self.mapped)
+        det = np.intersect1d(vis, truth_id)
+        right = truth_id[keypoint_index] == landmark_id
+        c = self._c
+        c["frames"] += 1
+        c["frames_accepted"] += int(keypoint_index.shape[0] > 0)
+        c["in_view"] += int(vis.shape[0])
+        c["detected"] += int(det.shape[0])
+        c["detected_accepted"] += int(det.shape[0]) if keypoint_index.shape[0] else 0
+        c["reidentified"] += int(np.intersect1d(vis, landmark_id[right]).shape[0])
+        c["accepted"] += int(keypoint_index.shape[0])
+        c["wrong"] += int((~right).sum())
+
+    def result(self) -> ReIdScore:
+        """Return the totals so far."""
+        return ReIdScore(**self._c)
