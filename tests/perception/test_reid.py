@@ -18,16 +18,20 @@ import numpy as np
 import pytest
 
 from vslam_fg.errors import ConfigError
-from vslam_fg.estimation.base import PoseEstimate
 from vslam_fg.geometry import se2
-from vslam_fg.perception.describe import DescriptorParams, orb_descriptors
-from vslam_fg.perception.detect import DetectParams, detect_corners
-from vslam_fg.perception.evaluate import ReIdScore, ReIdScorer
+from vslam_fg.perception.evaluate import ReIdScore
 from vslam_fg.perception.reid import Association, ReIdentifier, ReIdParams, hamming_matrix
 from vslam_fg.perception.tracker import Tracker
 from vslam_fg.records import RobotData
-from vslam_fg.sim.render import CameraFrames, RenderedFrame, camera_frames, render_frame
-from vslam_fg.sim.render_map import ViewMap, keypoint_truth, map_from_views
+from vslam_fg.sim.render import CameraFrames, camera_frames, render_frame
+from vslam_fg.sim.render_map import (
+    RevisitFrame,
+    ViewMap,
+    map_from_views,
+    pose_error,
+    revisit_frames,
+    score_revisit,
+)
 from vslam_fg.sim.scenario import Scenario, load_scenario
 from vslam_fg.sim.simulator import simulate
 
@@ -93,39 +97,22 @@ def _reid(room: Room, vm: ViewMap | None = None, params: ReIdParams | None = Non
     )
 
 
-@dataclass(frozen=True, kw_only=True)
-class Frame:
-    """A revisit frame: the true pose, the render (truth) and its keypoints."""
-
-    pose_xyt: np.ndarray
-    render: RenderedFrame
-    uv_px: np.ndarray
-    descriptors: np.ndarray
-
-
-def _revisit(room: Room, every: int) -> list[Frame]:
+def _revisit(room: Room, every: int) -> list[RevisitFrame]:
     """Render the revisit every ``every``-th camera frame, with fresh keypoints in each."""
     rd = room.scenario.robots[0]
     fr = _frames(room.robot, SPAN_S, every)
-    poses = se2.compose(fr.pose_xyt, np.array(REVISIT_OFFSET_XYT))
-    out = []
-    for k in range(poses.shape[0]):
-        f = render_frame(
-            room.scenario.world,
-            rd.camera,
-            rd.mount,
-            poses[k],
-            velocity_vw=fr.velocity_vw[k],
-            max_incidence_deg=room.scenario.features.max_incidence_deg,
-        )
-        uv = detect_corners(f.gray, np.zeros((0, 2)), 240, DetectParams())
-        desc, ok = orb_descriptors(f.gray, uv, DescriptorParams())
-        out.append(Frame(pose_xyt=poses[k], render=f, uv_px=uv[ok], descriptors=desc[ok]))
-    return out
+    return revisit_frames(
+        room.scenario.world,
+        rd.camera,
+        rd.mount,
+        se2.compose(fr.pose_xyt, np.array(REVISIT_OFFSET_XYT)),
+        velocity_vw=fr.velocity_vw,
+        max_incidence_deg=room.scenario.features.max_incidence_deg,
+    )
 
 
 @pytest.fixture(scope="module")
-def revisit(room: Room) -> list[Frame]:
+def revisit(room: Room) -> list[RevisitFrame]:
     """The revisit at 3.75 Hz (90 frames)."""
     return _revisit(room, 4)
 
@@ -133,36 +120,19 @@ def revisit(room: Room) -> list[Frame]:
 def _score(
     room: Room,
     reid: ReIdentifier,
-    frames: list[Frame],
+    frames: list[RevisitFrame],
     prior_std: tuple[float, float, float] | None,
     rng: np.random.Generator,
-) -> tuple[ReIdScore, list[Association], list[np.ndarray]]:
-    """Match every frame (with a perturbed truth as the prior, or none) and score it."""
-    scorer = ReIdScorer(room.map.landmark_id)
-    P = np.diag(np.asarray(prior_std if prior_std is not None else (1.0, 1.0, 1.0)) ** 2)
-    assocs: list[Association] = []
-    errs: list[np.ndarray] = []
-    w = room.scenario.world
-    for k, fr in enumerate(frames):
-        pose, f, uv, desc = fr.pose_xyt, fr.render, fr.uv_px, fr.descriptors
-        prior = None
-        if prior_std is not None:
-            xi = rng.multivariate_normal(np.zeros(3), P)
-            prior = PoseEstimate(t_ns=k, mean_xyt=se2.compose(pose, se2.exp(xi)), cov=P)
-        a = reid.match(uv, desc, prior)
-        kp, lid = a.accepted_pairs()
-        truth = keypoint_truth(w, f, uv, truth_px=TRUTH_PX)
-        scorer.add(truth, w.feature_id[f.landmark_idx], kp, lid)
-        assocs.append(a)
-        if a.pose is not None:
-            errs.append(_pose_error(a.pose, pose))
-    return scorer.result(), assocs, errs
-
-
-def _pose_error(est: PoseEstimate, truth: np.ndarray) -> np.ndarray:
-    """(position error m, heading error rad)."""
-    d = est.mean_xyt - truth
-    return np.array([math.hypot(d[0], d[1]), abs(se2.wrap_angle(float(d[2])))])
+) -> tuple[ReIdScore, list[Association], np.ndarray]:
+    return score_revisit(
+        room.scenario.world,
+        reid,
+        frames,
+        mapped_id=room.map.landmark_id,
+        prior_std_xyt=prior_std,
+        rng=rng,
+        truth_px=TRUTH_PX,
+    )
 
 
 #: measured on the 90-frame revisit (seeded; see the test docstrings), with a margin
@@ -192,7 +162,9 @@ def test_hamming_matrix_counts_bits() -> None:
     assert hamming_matrix(a, b).tolist() == [[0, 0, 32], [8, 8, 38]]
 
 
-def test_revisit_with_a_prior_reidentifies_the_room(room: Room, revisit: list[Frame]) -> None:
+def test_revisit_with_a_prior_reidentifies_the_room(
+    room: Room, revisit: list[RevisitFrame]
+) -> None:
     """The gated matching on the revisit, the prior drawn from (5 cm, 5 cm, 2 deg).
 
     Measured (seeds 1, 2; 49 mapped landmarks; 90 frames): 53 frames accepted; of the mapped
@@ -207,13 +179,13 @@ def test_revisit_with_a_prior_reidentifies_the_room(room: Room, revisit: list[Fr
     assert s.rate_accepted >= MIN_RATE_ACCEPTED
     assert s.rate_detected >= MIN_RATE_DETECTED
     assert s.precision >= MIN_PRECISION
-    e = np.array(errs)
+    e = errs
     assert int(np.sum(e[:, 0] > MAX_FIX_ERROR_M)) <= MAX_BAD_FIXES
     assert float(np.median(e[:, 0])) <= MAX_FIX_ERROR_M / 2
     assert float(e[:, 1].max()) <= MAX_FIX_ERROR_RAD
 
 
-def test_revisit_without_a_prior_relocalises(room: Room, revisit: list[Frame]) -> None:
+def test_revisit_without_a_prior_relocalises(room: Room, revisit: list[RevisitFrame]) -> None:
     """The same revisit matched against every landmark (no pose given).
 
     Measured: 52 frames accepted; 73.1 % of the detected mapped landmarks re-identified
@@ -225,7 +197,7 @@ def test_revisit_without_a_prior_relocalises(room: Room, revisit: list[Frame]) -
     assert s.rate_accepted >= MIN_RATE_ACCEPTED
     assert s.rate_detected >= MIN_RATE_DETECTED
     assert s.precision >= MIN_PRECISION
-    e = np.array(errs)
+    e = errs
     assert float(e[:, 0].max()) <= MAX_FIX_ERROR_M
     assert float(e[:, 1].max()) <= MAX_FIX_ERROR_RAD
     assert all(not a.with_prior and a.n_in_view == len(room.map.landmark_id) for a in assocs)
@@ -234,7 +206,7 @@ def test_revisit_without_a_prior_relocalises(room: Room, revisit: list[Frame]) -
 @pytest.mark.parametrize("which", ["positions", "descriptors"])
 @pytest.mark.parametrize("with_prior", [True, False])
 def test_a_wrong_map_is_refused(
-    room: Room, revisit: list[Frame], which: str, with_prior: bool
+    room: Room, revisit: list[RevisitFrame], which: str, with_prior: bool
 ) -> None:
     """A map whose landmarks are shuffled (positions, or appearances: another room's look)
     gives no accepted association in any of the 90 frames, with or without a prior."""
@@ -285,7 +257,7 @@ def test_kidnapped_start_relocalises_within_two_seconds(room: Room) -> None:
         a = reid.match(out.observations.uv_px, out.descriptors, None)
         if a.pose is not None:
             first = (fr.t_ns[k] - fr.t_ns[0]) * 1e-9 if first is None else first
-            errs.append(_pose_error(a.pose, poses[k]))
+            errs.append(pose_error(a.pose, poses[k]))
     assert first is not None and first <= RELOCALISE_WITHIN_S
     e = np.array(errs)
     assert float(e[:, 0].max()) <= MAX_FIX_ERROR_M
