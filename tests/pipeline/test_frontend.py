@@ -19,6 +19,8 @@ import numpy as np
 import pytest
 
 from vslam_fg.errors import ConfigError
+from vslam_fg.eval.metrics import interpolate_poses
+from vslam_fg.geometry.camera import world_to_pixels
 from vslam_fg.io.dataset import read_dataset, write_dataset
 from vslam_fg.io.tum import read_tum
 from vslam_fg.jobs.replay import replay_job
@@ -182,3 +184,94 @@ def test_map_from_images_keeps_the_tracks_descriptors(
     )
     want = np.stack([fe.descriptors[int(i)] for i in maps.features.ids.tolist()])
     np.testing.assert_array_equal(maps.features.appearance, want)
+
+
+#: localisation in the map from the same images: least share of the frames with an accepted
+#: (verified) re-identification, and least precision of the associations (a track is
+#: re-identified right when it gets the map landmark its own track made in the mapping run)
+MIN_FRAMES_ACCEPTED = 0.9
+MIN_REID_PRECISION = 0.99
+#: the localisation's online raw ATE at most this times the images path's own (SLAM) ATE
+MAP_ATE_FACTOR = 1.5
+#: associations of tracks whose own landmark is not in the map: 99th percentile of their map
+#: landmark's reprojection (from the true pose) off the track, pixels
+OTHER_REPROJ_P99_PX = 4.0
+
+
+def test_localise_in_a_saved_map_from_images(
+    office: Path, both: dict[str, dict[str, Any]], tmp_path: Path
+) -> None:
+    """``replay --frontend images --map MAP``: the tracks become the map's landmark ids.
+
+    The map is the one the images path saved from the same run (iSAM2 landmarks, each with
+    its track's ORB descriptor). The tracker is deterministic, so the replay's tracks are
+    the mapping run's: a track re-identified right gets the landmark its own track made.
+    Measured: 121/121 frames accepted; 11 690 of the 11 820 observations are of tracks whose
+    own landmark is in the map, all of them right; the other 130 (their own track was not
+    mapped; a later track on the same corner was) reproject within 2.1 px from the true pose
+    (99th percentile 2.0 px); online raw ATE 0.38 mm (the SLAM run's 0.42 mm).
+    """
+    from vslam_fg.maps import load_maps
+    from vslam_fg.pipeline.frontend import ImageFrontEnd, MapFrontEnd, reidentifier_of
+    from vslam_fg.pipeline.replay import run_estimator
+    from vslam_fg.pipeline.setup import image_frames, make_estimator, odometry_steps
+    from vslam_fg.records import Landmarks
+
+    map_path = Path(both["images"]["maps"]["robot0"]["path"])
+    maps = load_maps(map_path)
+    config = dataclasses.replace(load_replay_config("default"), known_landmarks=True)
+    rd = read_dataset(office).robots["robot0"]
+    cam, mount = rd.calibration.camera, rd.calibration.mount
+    assert cam is not None
+    known = Landmarks(id=maps.features.ids.copy(), xyz_m=maps.features.xyz_m.copy())
+    est = make_estimator("isam2", rd, config, known)
+    fe = MapFrontEnd(
+        ImageFrontEnd(cam, mount, config.tracker, np.random.default_rng(0)),
+        reidentifier_of(maps.features, cam, mount),
+        est.pose,
+    )
+    run_estimator(
+        est, "robot0", odometry_steps(rd, config), image_frames(rd, office / "robot0"), front_end=fe
+    )
+    s = fe.stats()
+    assert s.frames_accepted >= MIN_FRAMES_ACCEPTED * s.frames
+    # known answer: a track whose own landmark is in the map must get that landmark; the
+    # others (their own track did not make it into the map) must get a landmark that
+    # reprojects onto them from the true pose (groundtruth for scoring only)
+    assert rd.groundtruth is not None
+    in_map = set(maps.features.ids.tolist())
+    known_right = known_total = 0
+    other_err: list[float] = []
+    for tracked, out in zip(fe.images.produced, fe.produced, strict=True):
+        own_of = {
+            tuple(p): int(t)
+            for t, p in zip(tracked.track_id.tolist(), tracked.uv_px.tolist(), strict=True)
+        }
+        own = np.array([own_of[tuple(p)] for p in out.uv_px.tolist()], dtype=np.int64)
+        mine = np.isin(own, list(in_map))
+        known_total += int(mine.sum())
+        known_right += int((own[mine] == out.track_id[mine]).sum())
+        if (~mine).any():
+            pose = interpolate_poses(rd.groundtruth, np.array([out.t_ns]))[0]
+            xyz = maps.features.xyz_m[maps.features.rows_of(out.track_id[~mine])]
+            uv = world_to_pixels(cam, mount, pose, xyz)
+            other_err += np.linalg.norm(uv - out.uv_px[~mine], axis=1).tolist()
+    assert known_total > 0 and known_right >= MIN_REID_PRECISION * known_total
+    e = np.array(other_err)
+    assert e.size == 0 or float(np.percentile(e, 99)) <= OTHER_REPROJ_P99_PX
+    # the same through the replay job and its metrics
+    doc = replay_job(
+        office,
+        ["isam2"],
+        tmp_path / "loc",
+        load_replay_config("default"),
+        frontend="images",
+        map_in=map_path,
+        plots=False,
+    )
+    reid = doc["frontend"]["robot0"]["reid"]["isam2"]
+    assert reid["frames_accepted"] == s.frames_accepted
+    assert doc["localised_in_map"] == str(map_path)
+    ate = doc["summary"]["isam2"]["online_ate_raw_rmse_m"]
+    slam = both["images"]["summary"]["isam2"]["online_ate_raw_rmse_m"]
+    assert ate <= MAP_ATE_FACTOR * slam

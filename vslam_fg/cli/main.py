@@ -218,7 +218,10 @@ def build_parser() -> argparse.ArgumentParser:
         "--map",
         default=None,
         metavar="MAP",
-        help="localise in a saved map (its landmarks are the known ones; no groundtruth used)",
+        help=(
+            "localise in a saved map (its landmarks are the known ones; no groundtruth used; "
+            "with --frontend images the tracks are re-identified as its landmarks)"
+        ),
     )
     p.add_argument(
         "--rerun", default=None, metavar="FILE.rrd", help="write a Rerun log (rerun extra)"

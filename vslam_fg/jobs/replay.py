@@ -38,9 +38,16 @@ from vslam_fg.estimation.base import Estimator
 from vslam_fg.files import atomic_write_bytes, write_json
 from vslam_fg.io.formats import Format, read_any
 from vslam_fg.jobs.common import ProgressFactory, RunFolder, git_hash, peak_rss_mb
+from vslam_fg.maps import FeatureMap
 from vslam_fg.pipeline.evaluate import evaluate, is_known_map
 from vslam_fg.pipeline.events import Sighting
-from vslam_fg.pipeline.frontend import ImageFrontEnd, choose_frontend, feature_stream_of
+from vslam_fg.pipeline.frontend import (
+    ImageFrontEnd,
+    MapFrontEnd,
+    choose_frontend,
+    feature_stream_of,
+    reidentifier_of,
+)
 from vslam_fg.pipeline.loop import FrontEnd, Recorder
 from vslam_fg.pipeline.navigation import KnownLandmarks
 from vslam_fg.pipeline.recorders import RerunRecorder
@@ -78,6 +85,7 @@ def _iter_runs(
     seed: int = 0,
     frontends: dict[str, dict[str, Any]] | None = None,
     appearances: dict[str, dict[int, np.ndarray]] | None = None,
+    map_features: FeatureMap | None = None,
 ) -> Iterator[tuple[str, RobotData, RunRecord, Estimator, int | None]]:
     for r_index, robot_name in enumerate(robots):
         rd = dataset.robots[robot_name]
@@ -87,9 +95,9 @@ def _iter_runs(
         kind = choose_frontend(frontend, rd)
         tracker: ImageFrontEnd | None = None
         obs: list[Sighting]
+        cam = rd.calibration.camera
         if kind == "images":
             obs = list(image_frames(rd, image_root(folder, dataset, rd)))
-            cam = rd.calibration.camera
             if cam is None:
                 raise ConfigError(f"robot {robot_name}: the images path needs a camera")
             tracker = ImageFrontEnd(
@@ -98,15 +106,29 @@ def _iter_runs(
         else:
             obs = list(observations(rd))
         tracked: list[Sighting] | None = None
+        reid_stats: dict[str, Any] = {}
         for est_name in estimators:
             key_robot = r_index if len(robots) > 1 else None
             landmarks = known if known is not None else dataset.landmarks
-            if kind == "images":
+            on_map = kind == "images" and map_features is not None
+            if kind == "images" and not on_map:
                 landmarks = None  # the tracks' ids are not the dataset's landmark ids
             est = make_estimator(est_name, rd, config, landmarks, robot_index=key_robot)
             front: FrontEnd | None = KnownLandmarks(known.id) if known is not None else None
             run_obs = obs
-            if tracker is not None:
+            map_front: MapFrontEnd | None = None
+            if on_map:
+                # the observations depend on the estimator's pose (the gate): track again
+                assert map_features is not None and cam is not None
+                map_front = MapFrontEnd(
+                    ImageFrontEnd(
+                        cam, rd.calibration.mount, config.tracker, np.random.default_rng(seed)
+                    ),
+                    reidentifier_of(map_features, cam, rd.calibration.mount, seed=seed),
+                    est.pose,
+                )
+                front = map_front
+            elif tracker is not None:
                 if tracked is None:
                     front = tracker
                 else:
@@ -120,6 +142,15 @@ def _iter_runs(
                 rec = run_estimator(
                     est, robot_name, steps, run_obs, progress=bar, front_end=front, recorders=recs
                 )
+            if map_front is not None:
+                reid_stats[est_name] = dataclasses.asdict(map_front.stats())
+                if tracker is not None and not tracker.produced:
+                    tracker = map_front.images
+                rd_run = dataclasses.replace(
+                    rd, features=feature_stream_of(map_front.produced), track_truth=None
+                )
+                yield robot_name, rd_run, rec, est, key_robot
+                continue
             if tracker is not None and tracked is None:
                 tracked = list(tracker.produced)
                 # what the estimators saw: the tracker's observations, no track truth
@@ -139,6 +170,12 @@ def _iter_runs(
                     "groundtruth poses only; the landmarks are not scored (tracker ids have no "
                     "association to the true landmarks)"
                 )
+            if reid_stats:
+                doc["reid"] = reid_stats
+                doc["scoring"] = (
+                    "groundtruth poses only; the tracks are re-identified as the map's "
+                    "landmarks (ids of the map, not of the dataset)"
+                )
             frontends[robot_name] = doc
 
 
@@ -156,10 +193,7 @@ def _check_images_path(
     if "images" not in kinds:
         return False
     if map_in is not None:
-        raise ConfigError(
-            "--map with --frontend images: localising in a map needs re-identification of "
-            "its landmarks in the images, which is not built yet"
-        )
+        return True  # localisation in the map: the tracks are re-identified as its landmarks
     if config.known_landmarks:
         raise ConfigError(
             "--known-landmarks with --frontend images: the tracks' ids are not the dataset's "
@@ -231,10 +265,12 @@ def replay_job(
     names = robots or list(dataset.robots)
     images_path = _check_images_path(dataset, names, frontend, estimators, config, map_in=map_in)
     known = None
+    map_features = None
     if map_in is not None:
         from vslam_fg.maps import load_maps
 
         maps_in = load_maps(Path(map_in))
+        map_features = maps_in.features
         known = Landmarks(id=maps_in.features.ids.copy(), xyz_m=maps_in.features.xyz_m.copy())
         config = dataclasses.replace(config, known_landmarks=True)
     map_paths = (
@@ -263,6 +299,7 @@ def replay_job(
             seed=seed,
             frontends=frontends,
             appearances=appearances,
+            map_features=map_features,
         )
         for robot_name, rd, rec, est, key_robot in runs:
             if robot_name in map_paths and robot_name not in maps_written and rec.smoothed:

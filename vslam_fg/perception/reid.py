@@ -432,6 +432,44 @@ class ReIdentifier:
     def __len__(self) -> int:
         return int(self.landmark_id.shape[0])
 
+    def rows_of(self, landmark_id: ArrayLike) -> IntArray:
+        """Return the row of each landmark id, (M,), -1 where the id is not in the map."""
+        q = np.asarray(landmark_id, dtype=np.int64).reshape(-1)
+        order = np.argsort(self.landmark_id, kind="stable")
+        sid = self.landmark_id[order]
+        if sid.shape[0] == 0:
+            return np.full(q.shape[0], -1, np.int64)
+        pos = np.clip(np.searchsorted(sid, q), 0, sid.shape[0] - 1)
+        return np.where(sid[pos] == q, order[pos], -1).astype(np.int64)
+
+    def consistent(self, uv_px: ArrayLike, landmark_id: ArrayLike, pose: PoseEstimate) -> BoolArray:
+        """Tell which (keypoint, landmark) pairs lie inside the gate of a pose estimate.
+
+        The pair is kept when the landmark is in the map, in the depth range, and the
+        keypoint lies within ``gate_sigma`` of its predicted pixel under the projected
+        covariance (pose, landmark and keypoint noise; :func:`projected_gate`).
+
+        Args:
+            uv_px: (M, 2) keypoints, pixels.
+            landmark_id: (M,) the landmarks they are associated with.
+            pose: the pose estimate.
+
+        Returns:
+            (M,) booleans.
+        """
+        uv = np.asarray(uv_px, dtype=np.float64).reshape(-1, 2)
+        rows = self.rows_of(landmark_id)
+        known = rows >= 0
+        r = np.where(known, rows, 0)
+        pred, S, in_depth = projected_gate(
+            self.camera, self.mount, pose, self.xyz_m[r], self.cov[r], self.params.pixel_std_px
+        )
+        ok = known & in_depth
+        S = np.where(ok[:, None, None], S, np.eye(2))
+        d = np.where(ok[:, None], uv - pred, 0.0)
+        d2 = np.einsum("mi,mij,mj->m", d, np.linalg.inv(S), d)
+        return np.asarray(ok & (d2 <= self.params.gate_sigma**2), dtype=np.bool_)
+
     def match(
         self, uv_px: ArrayLike, descriptors: ArrayLike, prior: PoseEstimate | None
     ) -> Association:

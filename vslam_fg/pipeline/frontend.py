@@ -14,6 +14,12 @@ the landmark ids**. Each track's newest ORB descriptor (32 bytes) stays with the
 Nothing but the image and its time reaches the tracker: no ``tracks.csv``, ``landmarks.csv``,
 groundtruth or renderer ids. :meth:`ImageFrontEnd.stats` gives the tracker's counters
 (:class:`FrontEndStats`): tracks, their median length, features per frame, time per frame.
+
+:class:`MapFrontEnd` localises in a saved map from images: after the tracker, it
+re-identifies the tracks as the map's landmarks (:class:`~vslam_fg.perception.reid.ReIdentifier`,
+gated by the estimator's pose marginal, and verified geometrically) and returns observations
+**of the map's landmark ids**; a track keeps its landmark while it lives and stays inside the
+gate. Its counters are :class:`MapFrontEndStats`.
 """
 
 from __future__ import annotations
@@ -29,8 +35,11 @@ import numpy as np
 from numpy.typing import NDArray
 
 from vslam_fg.errors import ConfigError, FormatError
-from vslam_fg.estimation.base import Observations, PixelObservations
+from vslam_fg.estimation.base import Observations, PixelObservations, PoseEstimate
 from vslam_fg.geometry.camera import CameraMount, PinholeCamera
+from vslam_fg.maps import FeatureMap
+from vslam_fg.perception.describe import DESCRIPTOR_BYTES
+from vslam_fg.perception.reid import ReIdentifier, ReIdParams
 from vslam_fg.perception.tracker import Tracker, TrackerParams
 from vslam_fg.pipeline.events import ImageFrame, OdometryEvent, Sighting
 from vslam_fg.records import FeatureStream, RobotData
@@ -179,6 +188,211 @@ class ImageFrontEnd:
             width_px=int(cam.width_px),
             height_px=int(cam.height_px),
         )
+
+
+@dataclass(frozen=True, kw_only=True)
+class MapFrontEndStats:
+    """What the map front end did over a run.
+
+    Attributes:
+        frames: images seen.
+        frames_accepted: images whose re-identification was accepted (verified).
+        frames_relocalised: of those, accepted by the global matching (the gated one failed
+            or there was no pose estimate).
+        frames_observed: images that gave the estimator at least one mapped landmark.
+        observations: landmark observations given to the estimator.
+        associations: (track, landmark) associations made.
+        dropped_gate: remembered associations dropped because their landmark's prediction
+            no longer contained the track (the pose estimate's gate, or the verified pose's).
+        dropped_conflict: associations ended because another track took the landmark, or the
+            track was matched to another landmark.
+        rejected_gate: keypoints with no mapped landmark in their gate (summed over frames).
+        rejected_descriptor: gated keypoints with no descriptor match.
+        rejected_verification: tentative matches the geometric verification rejected.
+        landmarks_observed: distinct map landmarks observed.
+        match_median_ms: median wall time of the re-identification of one image, ms.
+    """
+
+    frames: int
+    frames_accepted: int
+    frames_relocalised: int
+    frames_observed: int
+    observations: int
+    associations: int
+    dropped_gate: int
+    dropped_conflict: int
+    rejected_gate: int
+    rejected_descriptor: int
+    rejected_verification: int
+    landmarks_observed: int
+    match_median_ms: float
+
+
+class MapFrontEnd:
+    """Images to observations of a saved map's landmarks: the tracker, then re-identification.
+
+    Each image: the images front end tracks it; the tracks (pixels and ORB descriptors) are
+    matched to the map with the pose estimate (``pose()``, the estimator's marginal) as the
+    gate, or, when that verifies nothing (or there is no pose), against every landmark
+    (``relocalise``). An accepted association gives each inlier track its landmark id; a
+    track keeps it while it lives, as long as the landmark's prediction (from the verified
+    pose, else from the pose estimate) contains it. Tracks without a landmark are not passed
+    on. The output's ids are the map's landmark ids, sorted.
+
+    Args:
+        images: the images front end (the tracker).
+        reid: the re-identifier holding the map.
+        pose: returns the current pose estimate (None: none; every image is matched
+            globally).
+        relocalise: match globally when the gated matching verifies nothing.
+    """
+
+    def __init__(
+        self,
+        images: ImageFrontEnd,
+        reid: ReIdentifier,
+        pose: Callable[[], PoseEstimate] | None = None,
+        *,
+        relocalise: bool = True,
+    ) -> None:
+        self.images = images
+        self.reid = reid
+        self.pose = pose
+        self.relocalise = relocalise
+        self.produced: list[PixelObservations] = []
+        self._track_lm: dict[int, int] = {}
+        self._c = dict.fromkeys(
+            (
+                "frames",
+                "frames_accepted",
+                "frames_relocalised",
+                "frames_observed",
+                "observations",
+                "associations",
+                "dropped_gate",
+                "dropped_conflict",
+                "rejected_gate",
+                "rejected_descriptor",
+                "rejected_verification",
+            ),
+            0,
+        )
+        self._seen: set[int] = set()
+        self._match_ms: list[float] = []
+
+    def observe_odometry(self, event: OdometryEvent) -> None:
+        """Pass the odometry arc to the tracker's motion prior."""
+        self.images.observe_odometry(event)
+
+    def __call__(self, event: Sighting) -> Observations:
+        """Track one image and return its observations of the map's landmarks."""
+        obs = self.images(event)
+        if not isinstance(event, ImageFrame) or not isinstance(obs, PixelObservations):
+            return obs
+        c = self._c
+        c["frames"] += 1
+        w0 = time.perf_counter()
+        tid = obs.track_id
+        desc = (
+            np.stack([self.images.descriptors[int(i)] for i in tid.tolist()])
+            if tid.shape[0]
+            else np.zeros((0, DESCRIPTOR_BYTES), np.uint8)
+        )
+        prior = self.pose() if self.pose is not None else None
+        a = self.reid.match(obs.uv_px, desc, prior)
+        if not a.accepted and prior is not None and self.relocalise:
+            a = self.reid.match(obs.uv_px, desc, None)
+        c["rejected_gate"] += a.n_rejected_gate
+        c["rejected_descriptor"] += a.n_rejected_descriptor
+        c["rejected_verification"] += a.n_rejected_verification
+        # forget the tracks that ended
+        alive = set(tid.tolist())
+        self._track_lm = {t: m for t, m in self._track_lm.items() if t in alive}
+        if a.accepted:
+            c["frames_accepted"] += 1
+            c["frames_relocalised"] += int(not a.with_prior)
+            kp, lid = a.accepted_pairs()
+            owner = {m: t for t, m in self._track_lm.items()}
+            for t, m in zip(tid[kp].tolist(), lid.tolist(), strict=True):
+                old = self._track_lm.get(t)
+                if old == m:
+                    continue
+                if old is not None:
+                    c["dropped_conflict"] += 1
+                prev = owner.get(m)
+                if prev is not None and prev != t:
+                    self._track_lm.pop(prev, None)
+                    c["dropped_conflict"] += 1
+                self._track_lm[t] = m
+                owner[m] = t
+                c["associations"] += 1
+        # gate the remembered associations: the verified pose, else the pose estimate
+        gate_pose = a.pose if a.accepted else prior
+        row = {int(t): k for k, t in enumerate(tid.tolist())}
+        if self._track_lm and gate_pose is not None:
+            ts = np.array(list(self._track_lm), dtype=np.int64)
+            ms = np.array([self._track_lm[int(t)] for t in ts.tolist()], dtype=np.int64)
+            uv = obs.uv_px[[row[int(t)] for t in ts.tolist()]]
+            ok = self.reid.consistent(uv, ms, gate_pose)
+            for t in ts[~ok].tolist():
+                del self._track_lm[int(t)]
+            c["dropped_gate"] += int((~ok).sum())
+        self._match_ms.append(1e3 * (time.perf_counter() - w0))
+        pairs = sorted((m, row[t]) for t, m in self._track_lm.items())
+        ids = np.array([m for m, _ in pairs], dtype=np.int64)
+        uv_out = obs.uv_px[[r for _, r in pairs]].reshape(-1, 2)
+        c["observations"] += int(ids.shape[0])
+        c["frames_observed"] += int(ids.shape[0] > 0)
+        self._seen.update(ids.tolist())
+        out = PixelObservations(t_ns=obs.t_ns, track_id=ids, uv_px=uv_out)
+        self.produced.append(out)
+        return out
+
+    def associations(self) -> dict[int, int]:
+        """Return the live ``{track id: map landmark id}`` associations."""
+        return dict(self._track_lm)
+
+    def stats(self) -> MapFrontEndStats:
+        """Return the counters so far (:class:`MapFrontEndStats`)."""
+        ms = np.array(self._match_ms, dtype=np.float64)
+        return MapFrontEndStats(
+            **self._c,
+            landmarks_observed=len(self._seen),
+            match_median_ms=float(np.median(ms)) if ms.size else math.nan,
+        )
+
+
+def reidentifier_of(
+    features: FeatureMap,
+    camera: PinholeCamera,
+    mount: CameraMount,
+    params: ReIdParams | None = None,
+    *,
+    seed: int = 0,
+) -> ReIdentifier:
+    """Build the re-identifier of a feature map: its ids, positions, covariances, appearances.
+
+    The appearances must be ORB descriptors (a map saved from the images path); a map whose
+    appearances are image patches gives descriptor matches that the verification rejects.
+
+    Raises:
+        ConfigError: a map whose appearance is not 32 bytes.
+    """
+    if features.params.appearance_bytes != DESCRIPTOR_BYTES:
+        raise ConfigError(
+            f"the map's appearance is {features.params.appearance_bytes} bytes; "
+            f"re-identification needs {DESCRIPTOR_BYTES}-byte ORB descriptors"
+        )
+    return ReIdentifier(
+        landmark_id=features.ids,
+        xyz_m=features.xyz_m,
+        cov=features.cov,
+        descriptors=features.appearance,
+        camera=camera,
+        mount=mount,
+        params=params,
+        rng=np.random.default_rng(seed),
+    )
 
 
 #: the front-end choices of ``vslam-fg replay --frontend``
