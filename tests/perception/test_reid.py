@@ -35,8 +35,9 @@ from vslam_fg.sim.render_map import (
 from vslam_fg.sim.scenario import Scenario, load_scenario
 from vslam_fg.sim.simulator import simulate
 
-#: a keypoint is on a landmark within this distance of its projection (the inlier threshold)
-TRUTH_PX = 3.0
+#: a keypoint is on a landmark within this distance of its projection (corners on the blurred
+#: X-junctions are found up to 4 px off the centre)
+TRUTH_PX = 5.0
 #: the mapping drive and the revisit: the office tour from 16 s to 40 s (the corridor, the
 #: turn into the north-west room's door, into the room and round its table)
 SPAN_S = (16.0, 40.0)
