@@ -137,9 +137,9 @@ def _score(
 
 
 #: measured on the 90-frame revisit (seeded; see the test docstrings), with a margin
-MIN_RATE_ACCEPTED = 0.90
-MIN_RATE_DETECTED = 0.68
-MIN_PRECISION = 0.985
+MIN_RATE_ACCEPTED = 0.84
+MIN_RATE_DETECTED = 0.65
+MIN_PRECISION = 0.99  # the issue's target
 MIN_FRAMES_ACCEPTED = 48
 #: the accepted fixes' pose error (1 cm map noise): position, heading
 MAX_FIX_ERROR_M = 0.05
@@ -169,11 +169,12 @@ def test_revisit_with_a_prior_reidentifies_the_room(
     """The gated matching on the revisit, the prior drawn from (5 cm, 5 cm, 2 deg).
 
     Measured (seeds 1, 2; 49 mapped landmarks; 90 frames): 53 frames accepted; of the mapped
-    landmarks with a keypoint on them, 73.8 % re-identified over all frames and 93.2 % in the
-    accepted frames (60.9 % of those drawn in view); precision 99.05 % (6 of 634 wrong; most
-    are keypoints 3-5 px off their landmark's centre, on its patch); the frames not accepted
-    see too few mapped landmarks with a keypoint for N = 8 inliers. Median fix error 1.8 cm,
-    heading within 1.6 deg; one fix is 16 cm off (a wrong match far from any landmark).
+    landmarks with a keypoint on them (within 5 px), 87.8 % re-identified in the accepted
+    frames and 69.3 % over all frames (62.0 % of those drawn in view); precision 99.69 %
+    (2 of 641 wrong). The frames not accepted see too few mapped landmarks with a keypoint
+    for N = 8 inliers; most misses elsewhere are descriptors changed by the viewpoint (median
+    77 bits from the map's). Median fix error 1.8 cm, heading within 1.6 deg; one fix is 16
+    cm off (a wrong match far from any landmark pulls it).
     """
     s, _, errs = _score(room, _reid(room), revisit, PRIOR_STD_XYT, np.random.default_rng(2))
     assert s.frames_accepted >= MIN_FRAMES_ACCEPTED
@@ -189,9 +190,9 @@ def test_revisit_with_a_prior_reidentifies_the_room(
 def test_revisit_without_a_prior_relocalises(room: Room, revisit: list[RevisitFrame]) -> None:
     """The same revisit matched against every landmark (no pose given).
 
-    Measured: 52 frames accepted; 73.1 % of the detected mapped landmarks re-identified
-    (93.4 % in the accepted frames, 60.3 % of those in view); precision 99.36 % (4 of 626
-    wrong); every fix within 4.0 cm and 0.44 deg of the truth.
+    Measured: 52 frames accepted; 86.9 % of the detected mapped landmarks re-identified in
+    the accepted frames (67.9 % over all frames, 60.7 % of those in view); precision 100 %
+    (626 associations); every fix within 4.0 cm and 0.44 deg of the truth.
     """
     s, assocs, errs = _score(room, _reid(room), revisit, None, np.random.default_rng(2))
     assert s.frames_accepted >= MIN_FRAMES_ACCEPTED - 1

@@ -14,7 +14,9 @@ an :class:`Association`: which keypoint is which mapped landmark, verified geome
    ellipse (Mahalanobis distance ``<= gate_sigma``). Without a pose estimate (a kidnapped
    start, a relocalisation), every landmark is a candidate for every keypoint.
 2. **Descriptors.** Among its candidates, a keypoint keeps its nearest landmark in Hamming
-   distance if the distance is at most ``max_hamming_bits`` and passes Lowe's ratio test
+   distance if the distance is at most ``max_hamming_bits`` (``max_hamming_gated_bits``
+   inside a pose gate, where the geometry already narrows the candidates) and passes Lowe's
+   ratio test
    against the second nearest (D. Lowe, "Distinctive image features from scale-invariant
    keypoints", IJCV 2004). A landmark claimed by several keypoints keeps the nearest.
 3. **Verification.** PnP-RANSAC (``cv2.solvePnPRansac``, AP3P minimal samples) on the
@@ -62,7 +64,9 @@ class ReIdParams:
     """Matching, gating and verification of the re-identification (module docstring).
 
     Attributes:
-        max_hamming_bits: largest Hamming distance of an accepted descriptor match (of 256).
+        max_hamming_bits: largest Hamming distance of an accepted descriptor match (of 256),
+            without a pose estimate.
+        max_hamming_gated_bits: the same inside the gate of a pose estimate.
         ratio: Lowe's ratio: the nearest candidate must be nearer than ``ratio`` times the
             second nearest (1.0: no ratio test).
         gate_sigma: half-size of the projected gate, in standard deviations (Mahalanobis
@@ -81,6 +85,7 @@ class ReIdParams:
     """
 
     max_hamming_bits: int = 64
+    max_hamming_gated_bits: int = 80
     ratio: float = 0.8
     gate_sigma: float = 3.0
     pixel_std_px: float = 1.0
@@ -92,10 +97,10 @@ class ReIdParams:
     pose_gate_chi2: float = 16.27
 
     def __post_init__(self) -> None:
-        if not 0 < self.max_hamming_bits <= 8 * DESCRIPTOR_BYTES:
-            raise ConfigError(
-                f"reid.max_hamming_bits must be in (0, 256], got {self.max_hamming_bits}"
-            )
+        for name in ("max_hamming_bits", "max_hamming_gated_bits"):
+            v = getattr(self, name)
+            if not 0 < v <= 8 * DESCRIPTOR_BYTES:
+                raise ConfigError(f"reid.{name} must be in (0, 256], got {v}")
         if not 0 < self.ratio <= 1:
             raise ConfigError(f"reid.ratio must be in (0, 1], got {self.ratio}")
         if not (self.gate_sigma > 0 and self.pixel_std_px > 0 and self.ransac_px > 0):
@@ -514,7 +519,8 @@ class ReIdentifier:
             n_in_view = len(self)
         has_cand = allowed.any(axis=1)
         n_rej_gate = int(n - has_cand.sum()) if prior is not None else 0
-        kp, lm = self._descriptor_matches(desc, allowed, described)
+        max_bits = p.max_hamming_gated_bits if prior is not None else p.max_hamming_bits
+        kp, lm = self._descriptor_matches(desc, allowed, described, max_bits)
         n_rej_desc = int(has_cand.sum()) - int(kp.shape[0])
         inlier = np.zeros(kp.shape[0], dtype=np.bool_)
         accepted = False
@@ -547,7 +553,7 @@ class ReIdentifier:
         )
 
     def _descriptor_matches(
-        self, desc: UInt8Array, allowed: BoolArray, rivals: BoolArray
+        self, desc: UInt8Array, allowed: BoolArray, rivals: BoolArray, max_bits: int
     ) -> tuple[IntArray, IntArray]:
         """Nearest allowed landmark of each keypoint, with the threshold, ratio and one-to-one.
 
@@ -571,7 +577,7 @@ class ReIdentifier:
         R = np.where(rivals, H, big)
         R[rows, best] = big
         d2 = R.min(axis=1)
-        ok = (d1 <= p.max_hamming_bits) & (d1 < p.ratio * d2)
+        ok = (d1 <= max_bits) & (d1 < p.ratio * d2)
         kp = np.flatnonzero(ok)
         lm = best[kp]
         # one-to-one: a landmark claimed twice keeps its nearest keypoint
