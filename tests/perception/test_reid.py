@@ -144,8 +144,6 @@ MIN_FRAMES_ACCEPTED = 48
 #: the accepted fixes' pose error (1 cm map noise): position, heading
 MAX_FIX_ERROR_M = 0.05
 MAX_FIX_ERROR_RAD = math.radians(2.0)
-#: a fix may miss by more than MAX_FIX_ERROR_M in this many accepted frames (prior mode)
-MAX_BAD_FIXES = 2
 
 
 def test_params_are_checked() -> None:
@@ -169,12 +167,11 @@ def test_revisit_with_a_prior_reidentifies_the_room(
     """The gated matching on the revisit, the prior drawn from (5 cm, 5 cm, 2 deg).
 
     Measured (seeds 1, 2; 49 mapped landmarks; 90 frames): 53 frames accepted; of the mapped
-    landmarks with a keypoint on them (within 5 px), 87.8 % re-identified in the accepted
-    frames and 69.3 % over all frames (62.0 % of those drawn in view); precision 99.69 %
-    (2 of 641 wrong). The frames not accepted see too few mapped landmarks with a keypoint
+    landmarks with a keypoint on them (within 5 px), 88.2 % re-identified in the accepted
+    frames and 69.6 % over all frames (62.3 % of those drawn in view); precision 99.84 %
+    (1 of 643 wrong). The frames not accepted see too few mapped landmarks with a keypoint
     for N = 8 inliers; most misses elsewhere are descriptors changed by the viewpoint (median
-    77 bits from the map's). Median fix error 1.8 cm, heading within 1.6 deg; one fix is 16
-    cm off (a wrong match far from any landmark pulls it).
+    77 bits from the map's). Every fix within 4.5 cm and 0.46 deg (median 1.75 cm).
     """
     s, _, errs = _score(room, _reid(room), revisit, PRIOR_STD_XYT, np.random.default_rng(2))
     assert s.frames_accepted >= MIN_FRAMES_ACCEPTED
@@ -182,7 +179,7 @@ def test_revisit_with_a_prior_reidentifies_the_room(
     assert s.rate_detected >= MIN_RATE_DETECTED
     assert s.precision >= MIN_PRECISION
     e = errs
-    assert int(np.sum(e[:, 0] > MAX_FIX_ERROR_M)) <= MAX_BAD_FIXES
+    assert float(e[:, 0].max()) <= MAX_FIX_ERROR_M
     assert float(np.median(e[:, 0])) <= MAX_FIX_ERROR_M / 2
     assert float(e[:, 1].max()) <= MAX_FIX_ERROR_RAD
 

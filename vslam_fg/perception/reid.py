@@ -24,9 +24,11 @@ an :class:`Association`: which keypoint is which mapped landmark, verified geome
    to a planar robot pose and refined by Gauss-Newton on the reprojection errors of the
    inliers (the planar model of eq. 1, three degrees of freedom; each residual whitened by
    the landmark's projected covariance plus the keypoint noise), reclassifying the inliers
-   at each round. The association is accepted only when at least ``min_inliers`` matches
-   reproject within ``gate_sigma`` standard deviations and, with a pose estimate, the
-   verified pose agrees with it (``pose_gate_chi2``); otherwise nothing is accepted.
+   at each round. With a pose estimate, the refinement is also started from it (on every
+   gated match) and the solution with more inliers is kept. The association is accepted
+   only when at least ``min_inliers`` matches reproject within ``gate_sigma`` standard
+   deviations and, with a pose estimate, the verified pose agrees with it
+   (``pose_gate_chi2``); otherwise nothing is accepted.
 
 The verified pose's covariance is ``(J^T J)^-1`` of the last whitened Gauss-Newton step,
 returned in the body frame (the convention of :class:`~vslam_fg.estimation.base.PoseEstimate`).
@@ -275,6 +277,7 @@ def refine_planar(
     world_cov: FloatArray,
     uv_px: FloatArray,
     params: ReIdParams,
+    initial_inliers: BoolArray | None = None,
 ) -> PlanarFix:
     """Refine a planar pose on matches by Gauss-Newton, reclassifying the inliers each round.
 
@@ -292,6 +295,9 @@ def refine_planar(
         world_cov: (M, 3, 3) their covariances, square metres.
         uv_px: (M, 2) their keypoints, pixels.
         params: thresholds (``gate_sigma``, ``refine_rounds``, ``pixel_std_px``).
+        initial_inliers: (M,) the matches of the first round (None: those within the gate
+            at the initial pose), e.g. every match when starting from a pose estimate whose
+            own gate chose them.
 
     Returns:
         The refined pose, its world-frame covariance and the inliers.
@@ -301,12 +307,14 @@ def refine_planar(
     g2 = params.gate_sigma**2
     cov_w = np.full((3, 3), np.nan)
     inl = np.zeros(m, dtype=np.bool_)
-    for _ in range(params.refine_rounds):
+    for rnd in range(params.refine_rounds):
         _, _, d2, depth = _whitened(
             camera, mount, pose, world_p, world_cov, uv_px, params.pixel_std_px
         )
         with np.errstate(invalid="ignore"):
             inl = np.asarray((depth > camera.min_depth_m) & (d2 <= g2), np.bool_)
+        if rnd == 0 and initial_inliers is not None:
+            inl = np.asarray(initial_inliers, dtype=np.bool_) & (depth > camera.min_depth_m)
         if int(inl.sum()) < 3:
             break
         for _gn in range(5):
@@ -333,6 +341,18 @@ def refine_planar(
         inl = np.asarray((depth > camera.min_depth_m) & (d2 <= g2), np.bool_)
     rms = float(np.sqrt(np.mean(d2[inl]))) if inl.any() else math.nan
     return PlanarFix(pose_xyt=pose, cov_world=cov_w, inlier=inl, rms_px=rms)
+
+
+def better_fix(a: PlanarFix | None, b: PlanarFix | None) -> PlanarFix | None:
+    """Return the fix with more inliers (then the smaller whitened RMS); None if neither."""
+    if a is None or b is None:
+        return a if b is None else b
+    na, nb = int(a.inlier.sum()), int(b.inlier.sum())
+    if na != nb:
+        return a if na > nb else b
+    ra = a.rms_px if math.isfinite(a.rms_px) else math.inf
+    rb = b.rms_px if math.isfinite(b.rms_px) else math.inf
+    return a if ra <= rb else b
 
 
 def verify_pnp(
@@ -526,6 +546,19 @@ class ReIdentifier:
         accepted = False
         pose: PoseEstimate | None = None
         fix = verify_pnp(self.camera, self.mount, self.xyz_m[lm], self.cov[lm], uv[kp], p, self.rng)
+        if prior is not None and kp.shape[0] >= p.min_inliers:
+            # a second hypothesis: the refinement from the pose estimate, on every gated match
+            alt = refine_planar(
+                self.camera,
+                self.mount,
+                prior.mean_xyt,
+                self.xyz_m[lm],
+                self.cov[lm],
+                uv[kp],
+                p,
+                initial_inliers=np.ones(kp.shape[0], dtype=np.bool_),
+            )
+            fix = better_fix(fix, alt)
         if fix is not None:
             inlier = fix.inlier
             if int(inlier.sum()) >= p.min_inliers and np.all(np.isfinite(fix.cov_world)):
