@@ -18,6 +18,7 @@ import numpy as np
 import pytest
 
 from vslam_fg.errors import ConfigError
+from vslam_fg.estimation.base import PoseEstimate
 from vslam_fg.geometry import se2
 from vslam_fg.perception.evaluate import ReIdScore
 from vslam_fg.perception.reid import Association, ReIdentifier, ReIdParams, hamming_matrix
@@ -261,3 +262,21 @@ def test_kidnapped_start_relocalises_within_two_seconds(room: Room) -> None:
     e = np.array(errs)
     assert float(e[:, 0].max()) <= MAX_FIX_ERROR_M
     assert float(e[:, 1].max()) <= MAX_FIX_ERROR_RAD
+
+
+def test_consistent_gates_associations_by_the_projected_covariance(
+    room: Room, revisit: list[RevisitFrame]
+) -> None:
+    """The accepted pairs of a frame lie inside the 3-sigma gate of the truth (5 cm, 2 deg);
+    the same pairs with the keypoints moved 60 px down (the heading std alone spreads the
+    gate sideways by about 70 px), or an unknown landmark, do not."""
+    reid = _reid(room)
+    fr = revisit[10]
+    a = reid.match(fr.uv_px, fr.descriptors, None)
+    kp, lid = a.accepted_pairs()
+    assert kp.size >= 8
+    truth = PoseEstimate(t_ns=0, mean_xyt=fr.pose_xyt, cov=np.diag(np.square(PRIOR_STD_XYT)))
+    assert reid.consistent(fr.uv_px[kp], lid, truth).all()
+    moved = fr.uv_px[kp] + np.array([0.0, 60.0])
+    assert not reid.consistent(moved, lid, truth).any()
+    assert not reid.consistent(fr.uv_px[kp[:1]], np.array([10**9]), truth).any()

@@ -275,3 +275,38 @@ def test_localise_in_a_saved_map_from_images(
     ate = doc["summary"]["isam2"]["online_ate_raw_rmse_m"]
     slam = both["images"]["summary"]["isam2"]["online_ate_raw_rmse_m"]
     assert ate <= MAP_ATE_FACTOR * slam
+
+
+def test_a_wrong_map_gives_no_observations(office: Path, both: dict[str, dict[str, Any]]) -> None:
+    """The saved map with its landmarks' positions shuffled: no image is accepted, nothing
+    reaches the estimator, and the refusals are counted (gated, then global matching)."""
+    from vslam_fg.maps import load_maps
+    from vslam_fg.perception.reid import ReIdentifier
+    from vslam_fg.pipeline.frontend import ImageFrontEnd, MapFrontEnd
+    from vslam_fg.pipeline.replay import run_estimator
+    from vslam_fg.pipeline.setup import image_frames, make_estimator, odometry_steps
+
+    f = load_maps(Path(both["images"]["maps"]["robot0"]["path"])).features
+    config = load_replay_config("default")
+    rd = read_dataset(office).robots["robot0"]
+    cam, mount = rd.calibration.camera, rd.calibration.mount
+    assert cam is not None
+    perm = np.random.default_rng(3).permutation(f.ids.shape[0])
+    reid = ReIdentifier(
+        landmark_id=f.ids,
+        xyz_m=f.xyz_m[perm],
+        cov=f.cov[perm],
+        descriptors=f.appearance,
+        camera=cam,
+        mount=mount,
+    )
+    est = make_estimator("dead_reckoning", rd, config, None)
+    fe = MapFrontEnd(
+        ImageFrontEnd(cam, mount, config.tracker, np.random.default_rng(0)), reid, est.pose
+    )
+    run_estimator(
+        est, "robot0", odometry_steps(rd, config), image_frames(rd, office / "robot0"), front_end=fe
+    )
+    s = fe.stats()
+    assert s.frames > 100 and s.frames_accepted == 0 and s.observations == 0
+    assert s.rejected_verification > 0 and s.rejected_gate > 0

@@ -39,7 +39,7 @@ from vslam_fg.estimation.base import Observations, PixelObservations, PoseEstima
 from vslam_fg.geometry.camera import CameraMount, PinholeCamera
 from vslam_fg.maps import FeatureMap
 from vslam_fg.perception.describe import DESCRIPTOR_BYTES
-from vslam_fg.perception.reid import ReIdentifier, ReIdParams
+from vslam_fg.perception.reid import Association, ReIdentifier, ReIdParams
 from vslam_fg.perception.tracker import Tracker, TrackerParams
 from vslam_fg.pipeline.events import ImageFrame, OdometryEvent, Sighting
 from vslam_fg.records import FeatureStream, RobotData
@@ -206,9 +206,11 @@ class MapFrontEndStats:
             no longer contained the track (the pose estimate's gate, or the verified pose's).
         dropped_conflict: associations ended because another track took the landmark, or the
             track was matched to another landmark.
-        rejected_gate: keypoints with no mapped landmark in their gate (summed over frames).
+        rejected_gate: keypoints with no mapped landmark in their gate.
         rejected_descriptor: gated keypoints with no descriptor match.
         rejected_verification: tentative matches the geometric verification rejected.
+            The three ``rejected_`` counts are summed over frames and over the matching
+            attempts of a frame (gated, then global).
         landmarks_observed: distinct map landmarks observed.
         match_median_ms: median wall time of the re-identification of one image, ms.
     """
@@ -299,12 +301,9 @@ class MapFrontEnd:
             else np.zeros((0, DESCRIPTOR_BYTES), np.uint8)
         )
         prior = self.pose() if self.pose is not None else None
-        a = self.reid.match(obs.uv_px, desc, prior)
+        a = self._match(obs.uv_px, desc, prior)
         if not a.accepted and prior is not None and self.relocalise:
-            a = self.reid.match(obs.uv_px, desc, None)
-        c["rejected_gate"] += a.n_rejected_gate
-        c["rejected_descriptor"] += a.n_rejected_descriptor
-        c["rejected_verification"] += a.n_rejected_verification
+            a = self._match(obs.uv_px, desc, None)
         # forget the tracks that ended
         alive = set(tid.tolist())
         self._track_lm = {t: m for t, m in self._track_lm.items() if t in alive}
@@ -347,6 +346,16 @@ class MapFrontEnd:
         out = PixelObservations(t_ns=obs.t_ns, track_id=ids, uv_px=uv_out)
         self.produced.append(out)
         return out
+
+    def _match(
+        self, uv_px: NDArray[np.float64], desc: UInt8Array, prior: PoseEstimate | None
+    ) -> Association:
+        a = self.reid.match(uv_px, desc, prior)
+        c = self._c
+        c["rejected_gate"] += a.n_rejected_gate
+        c["rejected_descriptor"] += a.n_rejected_descriptor
+        c["rejected_verification"] += a.n_rejected_verification
+        return a
 
     def associations(self) -> dict[int, int]:
         """Return the live ``{track id: map landmark id}`` associations."""
