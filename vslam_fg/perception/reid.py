@@ -57,9 +57,6 @@ UInt8Array = NDArray[np.uint8]
 
 log = logging.getLogger(__name__)
 
-#: bits set in each byte value (the popcount table of the Hamming distance)
-_POPCOUNT = np.array([bin(i).count("1") for i in range(256)], dtype=np.uint16)
-
 
 @dataclass(frozen=True, kw_only=True)
 class ReIdParams:
@@ -184,9 +181,15 @@ class PlanarFix:
 
 
 def hamming_matrix(a: UInt8Array, b: UInt8Array) -> NDArray[np.int64]:
-    """Hamming distances between every row of ``a`` (N, 32) and of ``b`` (K, 32), (N, K) bits."""
-    x = np.bitwise_xor(a[:, None, :], b[None, :, :])
-    return np.asarray(_POPCOUNT[x].sum(axis=-1), dtype=np.int64)
+    """Hamming distances between every row of ``a`` (N, 32) and of ``b`` (K, 32), (N, K) bits.
+
+    With the bits as 0/1 vectors, ``|x xor y| = |x| + |y| - 2 x.y``: one matrix product
+    (float32 holds these small integers exactly).
+    """
+    xa = np.unpackbits(np.asarray(a, np.uint8), axis=1).astype(np.float32)
+    xb = np.unpackbits(np.asarray(b, np.uint8), axis=1).astype(np.float32)
+    d = xa.sum(axis=1)[:, None] + xb.sum(axis=1)[None, :] - 2.0 * (xa @ xb.T)
+    return np.asarray(np.rint(d), dtype=np.int64)
 
 
 def projected_gate(
@@ -529,10 +532,11 @@ class ReIdentifier:
                     & (pred[:, 1] - half[:, 1] <= self.camera.height_px)
                 )
             in_view = np.asarray(in_depth & overlap, dtype=np.bool_)
-            Sinv = np.linalg.inv(np.where(in_view[:, None, None], S, np.eye(2)))
-            r = uv[:, None, :] - np.where(in_view[:, None], pred, 0.0)[None, :, :]
-            d2 = np.einsum("nki,kij,nkj->nk", r, Sinv, r)
-            gated = in_view[None, :] & (d2 <= p.gate_sigma**2)
+            cols = np.flatnonzero(in_view)
+            r = uv[:, None, :] - pred[cols][None, :, :]
+            d2 = np.einsum("nki,kij,nkj->nk", r, np.linalg.inv(S[cols]), r)
+            gated = np.zeros((n, len(self)), dtype=np.bool_)
+            gated[:, cols] = d2 <= p.gate_sigma**2
             allowed &= gated
             n_in_view = int(in_view.sum())
         else:
