@@ -17,7 +17,10 @@ for scoring: on the images path the landmarks are not scored (the tracks have no
 association to the true landmarks), and ``metrics.json`` says which front end ran, with the
 tracker's counters, under ``frontend``. A map saved from the images path (``map_out``) holds
 the tracker's observations as keyframe features and each track's ORB descriptor as its
-landmark's appearance.
+landmark's appearance. With a map to localise in (``map_in``), the images path runs
+:class:`~vslam_fg.pipeline.frontend.MapFrontEnd` per estimator (its gate is that estimator's
+pose): the tracks are re-identified as the map's landmarks, and ``metrics.json`` gives its
+counters under ``frontend.<robot>.reid.<estimator>``.
 """
 
 from __future__ import annotations
