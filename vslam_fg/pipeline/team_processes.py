@@ -43,7 +43,7 @@ def team_node_main(args: dict[str, Any]) -> None:
     """
     from vslam_fg.io.tum import write_tum
     from vslam_fg.maps.storage import save_maps
-    from vslam_fg.multirobot.node import NodeParams, map_digest, run_node
+    from vslam_fg.multirobot.node import NodeParams, link_counts, map_digest, run_node
     from vslam_fg.multirobot.transport import ZenohParams
     from vslam_fg.sim.scenario import load_scenario
     from vslam_fg.sim.simulator import simulate_robot
@@ -83,6 +83,7 @@ def team_node_main(args: dict[str, Any]) -> None:
         seed=seed + 101 * (i + 1),
     )
     res = run_node(mapping.maps, params)
+    counts = link_counts(res)
     t = time.perf_counter()
     merged = res.exchange.merged()
     merge_s = time.perf_counter() - t
@@ -103,12 +104,7 @@ def team_node_main(args: dict[str, Any]) -> None:
             "keyframes": len(mapping.maps.topo),
             "links": {
                 str(p): {
-                    "bytes_sent": s.bytes_sent,
-                    "bytes_received": s.bytes_received,
-                    "messages_sent": s.messages_sent,
-                    "messages_received": s.messages_received,
-                    "resent": s.resent,
-                    "refused": s.refused,
+                    **counts[str(p)],
                     "landmarks_sent": s.landmarks_sent,
                     "landmark_bytes_sent": s.landmark_bytes_sent,
                 }
