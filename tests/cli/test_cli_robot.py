@@ -247,7 +247,16 @@ def test_sigint_stops_the_robot_and_keeps_the_drive(
     cmd = [sys.executable, "-m", "vslam_fg.cli.main", "robot", "--port", "emulate"]
     cmd += ["--map", str(path), "--out", str(out), "goto", "8"]
     env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[2])}
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+    # the child gets SIGINT's default action even when this test runs in a background job
+    # (which inherits SIGINT ignored; the driver keeps an ignored SIGINT ignored)
+    proc = subprocess.Popen(
+        cmd,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env=env,
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
+    )
     try:
         deadline = time.monotonic() + 60.0
         while not (out / "run.json").exists() and time.monotonic() < deadline:

@@ -2,7 +2,8 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable
+import signal
+from collections.abc import Callable, Iterator
 
 import numpy as np
 import pytest
@@ -65,3 +66,18 @@ def make_model() -> Callable[..., KoalaRobotModel]:
 def make_link() -> Callable[..., FakeTransport]:
     """Fixture: :func:`fake_link`."""
     return fake_link
+
+
+@pytest.fixture
+def sigint_interrupts() -> Iterator[None]:
+    """Ctrl-C raises KeyboardInterrupt during the test, as in a shell's foreground job.
+
+    A process started in the background by a non-interactive shell (``cmd &``) inherits
+    SIGINT *ignored*, and the driver rightly keeps it ignored; the tests that send SIGINT
+    install Python's default handler for their duration.
+    """
+    old = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, old)

@@ -272,7 +272,9 @@ def test_watchdog_stops_the_robot_when_the_loop_stalls() -> None:
         assert np.allclose(e.true_pose_xyt(), p0)
 
 
-def test_sigint_inside_the_block_stops_the_robot(emu: KoalaEmulator) -> None:
+def test_sigint_inside_the_block_stops_the_robot(
+    emu: KoalaEmulator, sigint_interrupts: None
+) -> None:
     before = signal.getsignal(signal.SIGINT)
     with pytest.raises(KeyboardInterrupt), _open(emu) as drv:
         drv.set_velocity(0.2, 0.0)

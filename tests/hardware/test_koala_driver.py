@@ -260,7 +260,7 @@ def test_exception_in_the_block_stops_the_motors(
 
 
 def test_sigint_stops_the_motors_then_interrupts(
-    make_model: MakeModel, make_link: MakeLink
+    make_model: MakeModel, make_link: MakeLink, sigint_interrupts: None
 ) -> None:
     model = make_model()
     before = signal.getsignal(signal.SIGINT)
@@ -271,6 +271,25 @@ def test_sigint_stops_the_motors_then_interrupts(
         time.sleep(1.0)  # the handler raises long before
     assert model.speeds == (0, 0)
     assert signal.getsignal(signal.SIGINT) is before
+
+
+def test_an_ignored_sigint_stops_the_motors_and_stays_ignored(
+    make_model: MakeModel, make_link: MakeLink
+) -> None:
+    """A process that inherited SIGINT ignored (``nohup``, ``cmd &``): Ctrl-C still stops the
+    wheels, and does not end the program."""
+    model = make_model()
+    old = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        with KoalaDriver(make_link(model), KoalaParams(), LINK) as d:
+            d.set_velocity(0.2, 0.0)
+            assert model.speeds != (0, 0)
+            os.kill(os.getpid(), signal.SIGINT)
+            time.sleep(0.2)
+            assert model.speeds == (0, 0)
+        assert signal.getsignal(signal.SIGINT) == signal.SIG_IGN
+    finally:
+        signal.signal(signal.SIGINT, old)
 
 
 def test_sigterm_handler_stops_then_exits_143(make_model: MakeModel, make_link: MakeLink) -> None:
