@@ -33,13 +33,8 @@ from bag_samples import (
 from vslam_fg.errors import ConfigError, FormatError
 from vslam_fg.geometry import se2
 from vslam_fg.io.dataset import read_dataset
-from vslam_fg.io.rosbag import (
-    BagImportParams,
-    BagTopics,
-    _raw_pixels,
-    velocity_from_poses,
-    yaw_from_quaternion,
-)
+from vslam_fg.io.rosbag import BagImportParams, BagTopics
+from vslam_fg.io.rosbag_convert import raw_pixels, velocity_from_poses, yaw_from_quaternion
 from vslam_fg.jobs.import_bag import import_bag
 from vslam_fg.records import RobotData
 from vslam_fg.sim.render_images import dead_reckoning
@@ -326,10 +321,10 @@ def test_max_seconds_keeps_the_first_seconds_of_the_bag(tmp_path: Path) -> None:
 def test_raw_encodings_other_than_8_bit_are_refused() -> None:
     msg = types.SimpleNamespace(encoding="mono16", height=2, width=2, step=4, data=np.zeros(8))
     with pytest.raises(FormatError, match=r"topic /c: message 7: image encoding 'mono16'"):
-        _raw_pixels(Path("x.bag"), "/c", 7, msg)
+        raw_pixels(Path("x.bag"), "/c", 7, msg)
     short = types.SimpleNamespace(encoding="bgr8", height=2, width=2, step=6, data=np.zeros(6))
     with pytest.raises(FormatError, match="holds 6 bytes"):
-        _raw_pixels(Path("x.bag"), "/c", 0, short)
+        raw_pixels(Path("x.bag"), "/c", 0, short)
 
 
 def test_yaw_and_velocity_helpers_known_answers() -> None:
