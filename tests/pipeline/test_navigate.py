@@ -280,3 +280,34 @@ def test_explain_goals_job_says_what_each_goal_allows(
     assert "NOT servoable" in text and "last leg on the estimate" in text
     strict = explain_goals_job(sc, goals[1:2], explore=False, map_path=path, seed=0, strict=True)
     assert strict["goals"][0]["verdict"] == "refused"
+
+
+def test_a_keyframe_goal_by_its_pose_index() -> None:
+    """An explored map's keys are GTSAM symbols x<k>: the user names a keyframe by ``k``; a
+    number the map lacks is refused with the nearest indices it has."""
+    import gtsam
+
+    from vslam_fg.errors import ConfigError
+    from vslam_fg.maps.info import synthetic_maps
+    from vslam_fg.maps.mapset import MapSet
+    from vslam_fg.pipeline.goals import as_goal, keyframe_by_number
+
+    src = synthetic_maps(np.random.default_rng(0), n_landmarks=20, n_keyframes=4, loops=1)
+    maps = MapSet(src.params, origin=0)
+    for i, kf in enumerate(src.topo.keyframes()):
+        maps.add_keyframe(
+            key=int(gtsam.symbol("x", 3 * i)),
+            robot=0,
+            t_ns=kf.t_ns,
+            pose_xyt=kf.pose_xyt,
+            landmark_id=kf.landmark_id,
+            uv_px=kf.uv_px,
+        )
+    key6 = int(gtsam.symbol("x", 6))
+    assert keyframe_by_number(maps, 6) == key6
+    assert keyframe_by_number(maps, key6) == key6  # the key itself still works
+    goal = as_goal(maps, {}, 6)
+    assert goal.key == key6
+    np.testing.assert_array_equal(goal.world_T_goal, maps.topo.keyframe(key6).pose_xyt)
+    with pytest.raises(ConfigError, match=r"keyframe indices 0\.\.9; the nearest: 0, 3, 6, 9"):
+        keyframe_by_number(maps, 4)

@@ -76,12 +76,42 @@ class GoalSpec:
     true_xyt: FloatArray
 
 
+def keyframe_by_number(maps: MapSet, number: int) -> int:
+    """Return the key of the keyframe a user names by ``number``.
+
+    The number is the keyframe's key, or the pose index ``k`` of its key: an explored map's
+    keys are GTSAM symbols ``x<k>``, too long to type. A number that is neither gets an error
+    naming the indices the map has near it.
+
+    Raises:
+        ConfigError: no keyframe has that key or index (the message lists some that do).
+    """
+    from vslam_fg.multirobot.merge import pose_key_index
+
+    if number in maps.topo:
+        return number
+    index: dict[int, int] = {}
+    for k in maps.topo.keys():
+        try:
+            index.setdefault(pose_key_index(int(k)), int(k))
+        except ConfigError:
+            continue
+    if number in index:
+        return index[number]
+    have = sorted(index)
+    near = sorted(have, key=lambda i: abs(i - number))[:5]
+    raise ConfigError(
+        f"goal keyframe {number} is not in the map (keyframe indices {have[0]}..{have[-1]}; "
+        f"the nearest: {', '.join(str(i) for i in sorted(near))})"
+        if have
+        else f"goal keyframe {number} is not in the map (it has no keyframes)"
+    )
+
+
 def as_goal(maps: MapSet, truth: dict[int, FloatArray], g: Any) -> GoalSpec:
-    """Turn a user goal (a keyframe key, or (x, y, theta_rad)) into a :class:`GoalSpec`."""
+    """Turn a user goal (a keyframe key or index, or (x, y, theta_rad)) into a GoalSpec."""
     if isinstance(g, int | np.integer):
-        key = int(g)
-        if key not in maps.topo:
-            raise ConfigError(f"goal keyframe {key} is not in the map")
+        key = keyframe_by_number(maps, int(g))
         pose = maps.topo.keyframe(key).pose_xyt.copy()
         return GoalSpec(world_T_goal=pose, key=key, true_xyt=truth.get(key, pose))
     arr = np.asarray(g, np.float64).reshape(-1)
