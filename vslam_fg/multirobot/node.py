@@ -347,6 +347,63 @@ def scale_node_main(args: dict[str, Any]) -> None:
     )
 
 
+def free_tcp_ports(n: int) -> list[int]:
+    """Return ``n`` distinct free TCP ports on the loopback interface."""
+    import socket
+
+    socks = []
+    try:
+        for _ in range(n):
+            s = socket.socket()
+            s.bind(("127.0.0.1", 0))
+            socks.append(s)
+        return [int(s.getsockname()[1]) for s in socks]
+    finally:
+        for s in socks:
+            s.close()
+
+
+def run_loopback_team(
+    target: Callable[[dict[str, Any]], None],
+    per_robot: list[dict[str, Any]],
+    *,
+    join_s: float,
+    what: str,
+) -> None:
+    """Run one spawned process per robot, joined in a full mesh of Zenoh sessions on loopback.
+
+    Robot ``i`` gets ``listen`` on its own free loopback port and ``connect`` to every robot
+    before it (multicast scouting off), added to its ``per_robot[i]`` arguments, and runs
+    ``target(args)`` as process ``robot<i>``. All are joined within ``join_s`` seconds.
+
+    Raises:
+        ConfigError: a process failed or did not end in time (it is killed), naming ``what``.
+    """
+    import multiprocessing as mp
+
+    ports = free_tcp_ports(len(per_robot))
+    ctx = mp.get_context("spawn")
+    procs = []
+    for i, extra in enumerate(per_robot):
+        args = {
+            **extra,
+            "listen": [f"tcp/127.0.0.1:{ports[i]}"],
+            "connect": [f"tcp/127.0.0.1:{ports[j]}" for j in range(i)],
+        }
+        proc = ctx.Process(target=target, args=(args,), name=f"robot{i}")
+        proc.start()
+        procs.append(proc)
+    t0 = time.monotonic()
+    for proc in procs:
+        proc.join(max(1.0, join_s - (time.monotonic() - t0)))
+    failed = [proc.name for proc in procs if proc.is_alive() or proc.exitcode != 0]
+    for proc in procs:
+        if proc.is_alive():
+            proc.kill()
+    if failed:
+        raise ConfigError(f"{what} process(es) {failed} failed or timed out")
+
+
 def run_scale_processes(
     n_robots: int,
     out: Path,
@@ -367,46 +424,23 @@ def run_scale_processes(
         ConfigError: fewer than 2 robots, or a process failed or timed out.
     """
     import json
-    import multiprocessing as mp
-    import socket
 
     if n_robots < 2:
         raise ConfigError("a scale run over Zenoh needs at least 2 robots")
-    socks = []
-    for _ in range(n_robots):
-        s = socket.socket()
-        s.bind(("127.0.0.1", 0))
-        socks.append(s)
-    ports = [int(s.getsockname()[1]) for s in socks]
-    for s in socks:
-        s.close()
     out.mkdir(parents=True, exist_ok=True)
-    ctx = mp.get_context("spawn")
-    procs = []
-    for i in range(n_robots):
-        a = {
+    per_robot = [
+        {
             "robot": i,
             "n_robots": n_robots,
             "seed": seed,
             "out": str(out / f"robot{i}.json"),
-            "listen": [f"tcp/127.0.0.1:{ports[i]}"],
-            "connect": [f"tcp/127.0.0.1:{ports[j]}" for j in range(i)],
             "bus": bus,
             "budget_bps": budget_bps,
             "grow_s": grow_s,
             "max_s": timeout_s,
             **sizes,
         }
-        p = ctx.Process(target=scale_node_main, args=(a,), name=f"robot{i}")
-        p.start()
-        procs.append(p)
-    t0 = time.monotonic()
-    for p in procs:
-        p.join(max(1.0, timeout_s + 120.0 - (time.monotonic() - t0)))
-    failed = [p.name for p in procs if p.is_alive() or p.exitcode != 0]
-    for p in procs:
-        if p.is_alive():
-            p.kill()
-    if failed:
-        raise ConfigError(f"scale process(es) {failed} failed or timed out")
+        for i in range(n_robots)
+    ]
+    run_loopback_team(scale_node_main, per_robot, join_s=timeout_s + 120.0, what="scale")
     return [json.loads((out / f"robot{i}.json").read_text()) for i in range(n_robots)]

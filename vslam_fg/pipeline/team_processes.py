@@ -1,8 +1,9 @@
 """A simulated team as separate processes (``pipeline/team.py``), one per robot, over Zenoh.
 
 This module owns :func:`run_team_processes`, which starts one process per robot on free local
-TCP ports (:func:`free_tcp_ports`), and :func:`team_node_main`, the body of each process: map
-the robot's drive (``pipeline/team_sim.py``), share its map with every peer and merge theirs.
+TCP ports (:func:`vslam_fg.multirobot.node.run_loopback_team`), and :func:`team_node_main`,
+the body of each process: map the robot's drive (``pipeline/team_sim.py``), share its map with
+every peer and merge theirs.
 """
 
 from __future__ import annotations
@@ -16,6 +17,7 @@ import numpy as np
 
 from vslam_fg.errors import ConfigError
 from vslam_fg.multirobot.exchange import ExchangeParams
+from vslam_fg.multirobot.node import free_tcp_ports
 from vslam_fg.pipeline.setup import (
     ReplayConfig,
     truncate,
@@ -114,22 +116,6 @@ def team_node_main(args: dict[str, Any]) -> None:
     )
 
 
-def free_tcp_ports(n: int) -> list[int]:
-    """Return ``n`` distinct free TCP ports on the loopback interface."""
-    import socket
-
-    socks = []
-    try:
-        for _ in range(n):
-            s = socket.socket()
-            s.bind(("127.0.0.1", 0))
-            socks.append(s)
-        return [int(s.getsockname()[1]) for s in socks]
-    finally:
-        for s in socks:
-            s.close()
-
-
 def run_team_processes(
     scenario: str,
     n_robots: int,
@@ -154,38 +140,28 @@ def run_team_processes(
         ConfigError: a process failed or timed out.
     """
     import json
-    import multiprocessing as mp
 
-    ports = free_tcp_ports(n_robots)
-    ctx = mp.get_context("spawn")
-    procs = []
+    from vslam_fg.multirobot.node import run_loopback_team
+
     out.mkdir(parents=True, exist_ok=True)
-    for i in range(n_robots):
-        args = {
+    per_robot = [
+        {
             "scenario": scenario,
             "n_robots": n_robots,
             "robot": i,
             "seed": seed,
             "out": str(out),
-            "listen": [f"tcp/127.0.0.1:{ports[i]}"],
-            "connect": [f"tcp/127.0.0.1:{ports[j]}" for j in range(i)],
             "budget_bps": budget_bps,
             "loss": loss,
             "max_seconds": max_seconds,
             "max_s": timeout_s,
         }
-        p = ctx.Process(target=team_node_main, args=(args,), name=f"robot{i}")
-        p.start()
-        procs.append(p)
-    t0 = time.monotonic()
-    for p in procs:
-        p.join(max(1.0, timeout_s + 60.0 - (time.monotonic() - t0)))
-    failed = [p.name for p in procs if p.is_alive() or p.exitcode != 0]
-    for p in procs:
-        if p.is_alive():
-            p.kill()
-    if failed:
-        raise ConfigError(f"robot process(es) {failed} failed or timed out; see {out}")
+        for i in range(n_robots)
+    ]
+    try:
+        run_loopback_team(team_node_main, per_robot, join_s=timeout_s + 60.0, what="robot")
+    except ConfigError as exc:
+        raise ConfigError(f"{exc}; see {out}") from None
     sc = team_scenario(_load_scenario(scenario), n_robots)
     names = [r.name for r in sc.robots]
     return [json.loads((out / f"{nm}.json").read_text()) for nm in names]
