@@ -544,6 +544,7 @@ def navigate(args: argparse.Namespace) -> int:
             rerun=Path(args.rerun) if args.rerun else None,
             command=_command_line(),
             strict=bool(args.strict),
+            camera="rendered" if args.camera == "rendered" else "features",
         )
     _emit(doc)
     return 0

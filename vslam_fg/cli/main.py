@@ -243,6 +243,14 @@ def build_parser() -> argparse.ArgumentParser:
         help="refuse a goal whose image holds too few servoable features (else: reach it "
         "through a servoable pose and a last leg on the estimate)",
     )
+    p.add_argument(
+        "--camera",
+        choices=("features", "rendered"),
+        default="features",
+        help="what the simulated camera gives: the feature camera's tracks of mapped landmarks "
+        "(default), or rendered pixels through the tracker and re-identification (the map "
+        "needs ORB appearances: a map built from images)",
+    )
     add_common(p, out_default="navigate_out")
     p.set_defaults(func=lazy("navigate"))
 

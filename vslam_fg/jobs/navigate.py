@@ -44,6 +44,7 @@ def navigate_job(
     command: str = "vslam-fg navigate",
     rerun: Path | None = None,
     strict: bool = False,
+    camera: Literal["features", "rendered"] | None = None,
 ) -> dict[str, Any]:
     """Explore (or load) a map, drive to each goal, write ``out/navigation.json``.
 
@@ -73,6 +74,7 @@ def navigate_job(
         strict: refuse goals whose image holds fewer than ``min_features`` servoable
             features (``NavParams.strict``) instead of reaching them with a last leg on the
             estimate.
+        camera: ``features`` or ``rendered`` (``NavParams.camera``; None: the params').
 
     Returns:
         The content of ``navigation.json``.
@@ -86,6 +88,8 @@ def navigate_job(
     p = params or NavParams()
     if strict:
         p = dataclasses.replace(p, strict=True)
+    if camera is not None:
+        p = dataclasses.replace(p, camera=camera)
     run = RunFolder(out, command=command, force=force)
     run.check()
     if explore and map_path is not None:
@@ -114,7 +118,7 @@ def navigate_job(
         robot = sc.robots[0]
         rng = np.random.default_rng(seed)
         start = np.asarray(robot.start_pose_xyt, np.float64)
-        source = make_source(sc, robot, start, rng, pixel_std_px=p.pixel_std_px)
+        source = make_source(sc, robot, start, rng, pixel_std_px=p.pixel_std_px, camera=p.camera)
         recording = DatasetRecorder(source.first_readings())
         recs: list[Recorder] = [recording]
         live = None

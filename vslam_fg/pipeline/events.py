@@ -36,17 +36,34 @@ class OdometryEvent:
 
 @dataclass(frozen=True, kw_only=True)
 class ImageFrame:
-    """One camera image of a recording, not yet looked at (the images front end reads it).
+    """One camera image, not yet looked at (the images front end reads it).
 
-    Only the time and the file reach the front end: no ids, no groundtruth.
+    Only the time and the pixels reach the front end: no ids, no groundtruth. The pixels are
+    in a file (a recording's image) or in memory (a live camera's grab, or the simulated
+    camera's rendered view).
 
     Attributes:
         t_ns: image time.
-        path: the image file.
+        path: the image file (None: the image is ``pixels``).
+        pixels: (H, W) uint8 grayscale image in memory (None: read ``path``).
+        label: what error messages name when there is no file (e.g. ``rendered view``).
     """
 
     t_ns: int
-    path: Path
+    path: Path | None = None
+    pixels: NDArray[np.uint8] | None = None
+    label: str = "image"
+
+    def __post_init__(self) -> None:
+        if (self.path is None) == (self.pixels is None):
+            raise ValueError("an image frame has either a file or pixels in memory")
+
+    @property
+    def where(self) -> str:
+        """The file, or the label and time of an image in memory (for error messages)."""
+        if self.path is not None:
+            return str(self.path)
+        return f"{self.label} at t={self.t_ns * 1e-9:.3f} s"
 
 
 #: what a source gives the front end at an image time: observations, or a raw frame

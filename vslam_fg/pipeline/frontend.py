@@ -136,12 +136,16 @@ class ImageFrontEnd:
         if not isinstance(event, ImageFrame):
             return event
         w0 = time.perf_counter()
-        gray = self.read(event.path)
+        if event.pixels is not None:
+            gray = event.pixels
+        else:
+            assert event.path is not None
+            gray = self.read(event.path)
         w1 = time.perf_counter()
         cam = self.tracker.camera
         if gray.shape != (cam.height_px, cam.width_px):
             raise FormatError(
-                event.path,
+                event.where,
                 f"image of {gray.shape[1]}x{gray.shape[0]} px, but the camera (calibration) "
                 f"is {cam.width_px}x{cam.height_px}",
             )
@@ -253,7 +257,7 @@ class MapFrontEnd:
         self,
         images: ImageFrontEnd,
         reid: ReIdentifier,
-        pose: Callable[[], PoseEstimate] | None = None,
+        pose: Callable[[], PoseEstimate | None] | None = None,
         *,
         relocalise: bool = True,
     ) -> None:

@@ -230,7 +230,7 @@ def run_loop(
                 fe_s += time.perf_counter() - t
             elif isinstance(src_ev, ImageFrame):
                 raise ConfigError(
-                    f"an image frame ({src_ev.path}) reached the estimator: the images path "
+                    f"an image frame ({src_ev.where}) reached the estimator: the images path "
                     "needs a front end (the tracker)"
                 )
             else:

@@ -16,7 +16,11 @@ One tick of :func:`drive_route` (:func:`vslam_fg.pipeline.loop.run_loop`) per od
    clock) drives through the same code;
 4. the front end keeps only the tracks whose ids are landmarks of the robot's map
    (:class:`KnownLandmarks`: localisation in a known map; mismatched tracks carry fresh ids
-   and are never matched);
+   and are never matched). With ``NavParams.camera = "rendered"`` the camera gives rendered
+   pixels instead (:class:`vslam_fg.pipeline.sources.RenderedCamera`), and the front end is
+   the tracker plus re-identification against the map's ORB appearances, gated by the
+   estimator's marginal (:func:`map_front_end`): no landmark id reaches the loop from the
+   simulator;
 5. the counters (:class:`vslam_fg.pipeline.navmetrics.DriveCounters`) score the tick against
    the true pose; nothing else reads it.
 
@@ -49,10 +53,11 @@ from vslam_fg.control.subgoal import MinDepth, SubGoal
 from vslam_fg.control.virtual import add_goal_node, covisibility
 from vslam_fg.control.visibility import Evidence
 from vslam_fg.errors import ConfigError
-from vslam_fg.estimation.base import Estimator, Observations, PixelObservations
+from vslam_fg.estimation.base import Estimator, Observations, PixelObservations, PoseEstimate
 from vslam_fg.maps.mapset import MapSet
 from vslam_fg.maps.topological import NoRouteError
 from vslam_fg.pipeline.events import ImageFrame, Sighting
+from vslam_fg.pipeline.frontend import ImageFrontEnd, MapFrontEnd, reidentifier_of
 from vslam_fg.pipeline.goals import (
     GoalSpec,
     check_goal,
@@ -61,7 +66,7 @@ from vslam_fg.pipeline.goals import (
     plan_goal,
     strict_refusal,
 )
-from vslam_fg.pipeline.loop import Recorder, Source, run_loop
+from vslam_fg.pipeline.loop import FrontEnd, Recorder, Source, run_loop
 from vslam_fg.pipeline.navmetrics import DriveCounters, DriveResult, merge_drives
 from vslam_fg.pipeline.navparams import (
     NavParams,
@@ -71,7 +76,7 @@ from vslam_fg.pipeline.navparams import (
     route_params,
 )
 from vslam_fg.pipeline.setup import ReplayConfig, build_estimator
-from vslam_fg.pipeline.sources import SimSource
+from vslam_fg.pipeline.sources import RenderedCamera, SimSource
 from vslam_fg.records import Landmarks, RobotCalibration
 from vslam_fg.sim.robot import SimRobot
 from vslam_fg.sim.scenario import RobotConfig, Scenario
@@ -145,13 +150,58 @@ class KnownLandmarks:
         """
         if isinstance(obs, ImageFrame):
             raise ConfigError(
-                f"{obs.path}: the map's landmarks are matched by id; an image needs the "
+                f"{obs.where}: the map's landmarks are matched by id; an image needs the "
                 "re-identification front end"
             )
         if not isinstance(obs, PixelObservations):
             return obs
         sel = np.isin(obs.track_id, self.ids)
         return PixelObservations(t_ns=obs.t_ns, track_id=obs.track_id[sel], uv_px=obs.uv_px[sel])
+
+
+class CurrentPose:
+    """The pose of the estimator now driving (the re-identification's gate; set per goal)."""
+
+    def __init__(self) -> None:
+        self.estimator: Estimator | None = None
+
+    def __call__(self) -> PoseEstimate | None:
+        """Return the estimator's newest pose and marginal (None before the first goal)."""
+        return None if self.estimator is None else self.estimator.pose()
+
+
+def map_front_end(
+    maps: MapSet, robot: RobotConfig, params: NavParams, *, seed: int = 0
+) -> tuple[FrontEnd, CurrentPose | None]:
+    """Return the navigation front end for ``params.camera``, and the pose it gates by.
+
+    ``features``: :class:`KnownLandmarks` over the map's ids (no pose needed).
+    ``rendered``: the tracker (:class:`~vslam_fg.pipeline.frontend.ImageFrontEnd`) and the
+    re-identification of its tracks as the map's landmarks
+    (:class:`~vslam_fg.pipeline.frontend.MapFrontEnd`), gated by the :class:`CurrentPose`
+    returned beside it (give it each goal's estimator).
+
+    Raises:
+        ConfigError: ``rendered`` with a map whose appearances are not ORB descriptors.
+    """
+    if params.camera == "features":
+        return KnownLandmarks(maps.features.ids), None
+    if not maps.features.appearance.any():
+        raise ConfigError(
+            "the rendered camera re-identifies the map's landmarks by appearance, but this map "
+            "holds none (built from the feature path); build it from images: vslam-fg replay "
+            "DATASET --frontend images --map-out MAP"
+        )
+    pose = CurrentPose()
+    rng_track, rng_reid = np.random.default_rng(seed).spawn(2)
+    images = ImageFrontEnd(robot.camera, robot.mount, rng=rng_track)
+    reid = reidentifier_of(
+        maps.features,
+        robot.camera,
+        robot.mount,
+        seed=int(rng_reid.integers(2**31)),
+    )
+    return MapFrontEnd(images, reid, pose), pose
 
 
 def map_landmarks(maps: MapSet) -> Landmarks:
@@ -199,6 +249,7 @@ def make_source(
     rng: np.random.Generator,
     *,
     pixel_std_px: float | None = None,
+    camera: str = "features",
 ) -> SimSource:
     """Return the simulated robot and camera at a true start pose, as a loop source.
 
@@ -208,6 +259,8 @@ def make_source(
         start_xyt: (3,) true start pose.
         rng: random source, spawned into motion and camera streams.
         pixel_std_px: override the robot's pixel noise (None: the scenario's).
+        camera: ``features`` (the feature camera's tracks) or ``rendered`` (rendered
+            pixels, :class:`~vslam_fg.pipeline.sources.RenderedCamera`).
     """
     rng_motion, rng_camera = rng.spawn(2)
     noise = robot.pixel_noise
@@ -220,16 +273,27 @@ def make_source(
         start_xyt=start_xyt,
         rng=rng_motion,
     )
-    camera = SimCamera(
+    sim_camera = SimCamera(
         scenario.world, robot.camera, robot.mount, scenario.features, noise, rng_camera
+    )
+    rendered = (
+        RenderedCamera(
+            scenario.world,
+            robot.camera,
+            robot.mount,
+            max_incidence_deg=scenario.features.max_incidence_deg,
+        )
+        if camera == "rendered"
+        else None
     )
     return SimSource(
         sim,
-        camera,
+        sim_camera,
         camera_rate_hz=robot.camera_rate_hz,
         odometry_noise=robot.wheel_noise,
         calibration=calibration_of(robot),
         name=robot.name,
+        rendered=rendered,
     )
 
 
@@ -237,7 +301,7 @@ def drive_route(
     source: DrivenSource,
     estimator: Estimator,
     follower: RouteFollower,
-    front_end: KnownLandmarks,
+    front_end: FrontEnd,
     params: NavParams,
     *,
     robot: RobotConfig,
@@ -251,7 +315,7 @@ def drive_route(
         source: the simulated robot or the robot (its clock and pose advance).
         estimator: the estimator, already at the robot's time.
         follower: the route follower.
-        front_end: keeps the observations of mapped landmarks.
+        front_end: gives the observations of mapped landmarks (:func:`map_front_end`).
         params: navigation parameters.
         robot: the robot (camera, mount).
         world: the true world, for the counters (scoring only).
@@ -370,9 +434,13 @@ def navigate_goals(
     rp = route_params(robot, p)
     delta = rp.final.delta_rad
     known = map_landmarks(maps)
-    front_end = KnownLandmarks(known.id)
+    # the rendered camera's front end draws its own seed (the feature camera's streams stay)
+    fe_seed = int(rng.integers(2**31)) if p.camera == "rendered" else 0
+    front_end, gate_pose = map_front_end(maps, robot, p, seed=fe_seed)
     if source is None:
-        source = make_source(scenario, robot, start_xyt, rng, pixel_std_px=p.pixel_std_px)
+        source = make_source(
+            scenario, robot, start_xyt, rng, pixel_std_px=p.pixel_std_px, camera=p.camera
+        )
     est_xyt = np.asarray(start_xyt, np.float64).reshape(3).copy()
     std_xy, std_th = p.start_std_xy_m, p.start_std_theta_rad
     last_ids: IntArray | None = None
@@ -464,6 +532,8 @@ def navigate_goals(
         est = build_estimator(
             p.estimator, calib, cfg, known, start_xyt=est_xyt, t0_ns=int(source.t_ns)
         )
+        if gate_pose is not None:
+            gate_pose.estimator = est
         length0 = source.path_length_m
         t_goal0 = source.t_ns
         legs: list[dict[str, Any]] = []
@@ -525,6 +595,9 @@ def navigate_goals(
         info["n_goal_image_usable"] = n_usable
         rec = goal_record(goal, res, start_true, subs, delta, info)
         rec["goal_test"] = expl.to_json()
+        if isinstance(front_end, MapFrontEnd):
+            # the re-identification's counters so far (cumulative over the goals)
+            rec["front_end"] = dataclasses.asdict(front_end.stats())
         if add_nodes and goal.key is None and res.status == "reached" and res.last_obs is not None:
             rec["new_node_key"] = add_goal_node(
                 maps,

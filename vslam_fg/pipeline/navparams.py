@@ -64,6 +64,11 @@ class NavParams:
         start_std_xy_m: prior std of the start position given to the estimator, metres.
         start_std_theta_rad: prior std of the start heading, radians.
         pixel_std_px: pixel noise of the simulated camera (None: the scenario's).
+        camera: what the robot's camera gives the loop: ``features``, the simulated feature
+            camera's tracks of the map's landmarks (ids known); ``rendered``, the world's
+            rendered pixels, through the tracker and re-identification against the map
+            (:class:`vslam_fg.pipeline.frontend.MapFrontEnd`; the map needs ORB
+            appearances, as a map built from images has).
         max_goal_features: most goal features given to the controller (the most central).
         view_margin_deg: goal features must lie this far inside the controller's ``Delta``
             at the goal, degrees.
@@ -113,6 +118,7 @@ class NavParams:
     start_std_xy_m: float = 0.01
     start_std_theta_rad: float = 0.01
     pixel_std_px: float | None = None
+    camera: Literal["features", "rendered"] = "features"
     max_goal_features: int = 12
     view_margin_deg: float = 1.5
     depth_margin_m: float = 1.0
@@ -128,6 +134,8 @@ class NavParams:
     def __post_init__(self) -> None:
         if self.estimator not in ("isam2", "lms"):
             raise ConfigError(f"estimator must be 'isam2' or 'lms', got {self.estimator!r}")
+        if self.camera not in ("features", "rendered"):
+            raise ConfigError(f"camera must be 'features' or 'rendered', got {self.camera!r}")
         for name in (
             "final_pos_tol_m",
             "final_heading_tol_deg",

@@ -2,9 +2,11 @@
 
 :func:`oracle_maps` builds a feature map from the world's true landmarks and a topological map
 of keyframes at the true poses of the scenario's route, with the noisy pixels of the simulated
-camera. It reads groundtruth by design: it is the simulator's answer, used by tests and by
-the servoing study's "oracle" variant to study the controller apart from mapping. No map
-builder of the pipeline uses it.
+camera. With ``appearance="orb"`` each landmark drawn in the keyframes' rendered views also
+gets the ORB descriptor of its pixels there (:func:`vslam_fg.sim.render_map.map_from_views`),
+so that the rendered camera's re-identification can match the map. It reads groundtruth by
+design: it is the simulator's answer, used by tests and by the servoing study's "oracle"
+variant to study the controller apart from mapping. No map builder of the pipeline uses it.
 """
 
 from __future__ import annotations
@@ -31,6 +33,7 @@ def oracle_maps(
     robot_index: int = 0,
     max_seconds: float | None = None,
     pixel_std_px: float | None = None,
+    appearance: str = "none",
 ) -> tuple[MapSet, dict[int, FloatArray]]:
     """Build maps from groundtruth: true landmarks, keyframes at true poses of the route.
 
@@ -39,9 +42,20 @@ def oracle_maps(
     of the simulated front end (outlier tracks removed). A map with no estimation error, for
     tests and for studying the controller apart from mapping.
 
+    Args:
+        scenario: the scenario (its route is driven).
+        seed: the simulation's seed.
+        robot_index: which robot.
+        max_seconds: drive only this long (None: the scenario's duration).
+        pixel_std_px: override the pixel noise (None: the scenario's).
+        appearance: ``none`` (zero appearances) or ``orb`` (descriptors from the
+            keyframes' rendered views; landmarks never drawn keep zeros).
+
     Returns:
         The maps, and each keyframe's true pose (here equal to its map pose).
     """
+    if appearance not in ("none", "orb"):
+        raise ValueError(f"appearance must be 'none' or 'orb', got {appearance!r}")
 
     sc = scenario
     if pixel_std_px is not None:
@@ -90,4 +104,24 @@ def oracle_maps(
         if res.inserted:
             truth[key] = pose.copy()
             last_pose, last_ids = pose, ids
+    if appearance == "orb" and truth:
+        from vslam_fg.sim.render_map import map_from_views
+
+        robot = sc.robots[robot_index]
+        views = map_from_views(
+            world,
+            robot.camera,
+            robot.mount,
+            np.stack(list(truth.values())),
+            rng=np.random.default_rng(seed),
+            xyz_std_m=0.0,
+            max_incidence_deg=sc.features.max_incidence_deg,
+        )
+        rows = maps.features.rows_of(views.landmark_id)
+        maps.add_landmarks(
+            landmark_id=views.landmark_id,
+            xyz_m=maps.features.xyz_m[rows],
+            cov=maps.features.cov[rows],
+            appearance=views.descriptors,
+        )
     return maps, truth
