@@ -3,7 +3,8 @@
 Usage (from the repository root)::
 
     OPENBLAS_NUM_THREADS=1 python experiments/robot/emulated_goals.py [--n-goals 20]
-        [--seed 0] [--out DIR]
+        [--seed 0] [--out DIR] [--camera features|rendered] [--runs in_process,emulated]
+        [--map MAP]
 
 The same goals are driven twice from the office robot's start, in turn, in the same map:
 
@@ -19,12 +20,17 @@ with the route's noisy pixels, :func:`vslam_fg.sim.oracle.oracle_maps`), so both
 one map with no mapping error and the figures compare the two loops, not two maps. Goals are
 keyframes of that map (mapped goals), ``--n-goals`` of them chained along the route, each
 1-4 m of route ahead of the previous one (:func:`chain_goals`, seeded), driven in turn. Both
-runs are scored against their own true poses (the emulator's physics, the simulator's). The
-camera is the simulated feature camera, not rendered pixels: driving from rendered images
-needs the image front end in navigation.
+runs are scored against their own true poses (the emulator's physics, the simulator's).
 
-Writes ``OUT/emulated_goals.json`` (config, seed, git hash, both runs' goal records and
-summaries, the emulated run's latency and link counts) and ``OUT/emulated_goals.md``.
+``--camera features`` (default): the simulated feature camera (the map's landmark ids known).
+``--camera rendered``: rendered pixels through the tracker and re-identification against the
+map's ORB appearances (the oracle map with ``appearance="orb"``, or ``--map``: a map built
+from images, ``vslam-fg replay DS --frontend images --map-out MAP``); no landmark id reaches
+the loop from the simulator. With ``--map`` the goals are that map's keyframes.
+
+Writes ``OUT/emulated_goals.json`` (config, seed, git hash, the runs' goal records and
+summaries, the emulated run's latency and link counts) and ``OUT/emulated_goals.md``; with
+``--camera rendered``, ``OUT/emulated_goals_rendered.{json,md}``.
 """
 
 from __future__ import annotations
@@ -40,7 +46,7 @@ import numpy as np
 from vslam_fg.files import atomic_write_text, to_jsonable, write_json
 from vslam_fg.jobs.common import git_hash
 from vslam_fg.jobs.robot import parse_port, robot_goto_job
-from vslam_fg.maps import save_maps
+from vslam_fg.maps import load_maps, save_maps
 from vslam_fg.pipeline.goals import as_goal, summarise
 from vslam_fg.pipeline.navigation import navigate_goals
 from vslam_fg.pipeline.navparams import NavParams
@@ -90,49 +96,73 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--n-goals", type=int, default=20)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", type=Path, default=HERE / "results")
+    ap.add_argument("--camera", choices=("features", "rendered"), default="features")
+    ap.add_argument("--runs", default="in_process,emulated")
+    ap.add_argument("--map", type=Path, default=None, help="a saved map instead of the oracle")
     args = ap.parse_args(argv)
+    runs = {r.strip() for r in args.runs.split(",") if r.strip()}
+    if not runs <= {"in_process", "emulated"}:
+        ap.error(f"--runs: expected in_process and/or emulated, got {args.runs}")
     logging.basicConfig(level=logging.WARNING)
     sc = load_scenario("office")
-    maps, _truth = oracle_maps(sc, seed=args.seed)
+    rendered = args.camera == "rendered"
     work = HERE / "out"
     work.mkdir(parents=True, exist_ok=True)
-    map_path = save_maps(work / "office_oracle.vsfgmap", maps)
+    suffix = ("_rendered" if rendered else "") + ("_map" if args.map is not None else "")
+    if args.map is not None:
+        map_path = args.map
+        maps = load_maps(map_path)
+    else:
+        maps, _truth = oracle_maps(sc, seed=args.seed, appearance="orb" if rendered else "none")
+        map_path = save_maps(work / f"office_oracle{suffix}.vsfgmap", maps)
     goal_keys = chain_goals(maps, args.n_goals, np.random.default_rng(args.seed))
-    params = NavParams(max_duration_s=MAX_GOAL_S)
+    params = NavParams(max_duration_s=MAX_GOAL_S, camera=args.camera)
     start = np.asarray(sc.robots[0].start_pose_xyt, np.float64)
 
-    t0 = time.perf_counter()
-    inproc = navigate_goals(
-        sc,
-        maps,
-        [as_goal(maps, {}, k) for k in goal_keys],
-        start_xyt=start,
-        rng=np.random.default_rng(args.seed),
-        params=params,
-        add_nodes=False,
-    )
-    inproc_wall = time.perf_counter() - t0
+    inproc: list[dict[str, Any]] = []
+    inproc_wall = float("nan")
+    if "in_process" in runs:
+        t0 = time.perf_counter()
+        inproc = navigate_goals(
+            sc,
+            maps,
+            [as_goal(maps, {}, k) for k in goal_keys],
+            start_xyt=start,
+            rng=np.random.default_rng(args.seed),
+            params=params,
+            add_nodes=False,
+        )
+        inproc_wall = time.perf_counter() - t0
 
-    t0 = time.perf_counter()
-    emu = robot_goto_job(
-        parse_port("emulate"),
-        "sim",
-        goal_keys,
-        map_path=map_path,
-        out=work / "emulated",
-        seed=args.seed,
-        max_seconds=MAX_GOAL_S,
-        params=params,
-        force=True,
-        command="experiments/robot/emulated_goals.py",
-    )
-    emu_wall = time.perf_counter() - t0
+    emu: dict[str, Any] = {}
+    emu_wall = float("nan")
+    if "emulated" in runs:
+        t0 = time.perf_counter()
+        emu = robot_goto_job(
+            parse_port("emulate"),
+            "render" if rendered else "sim",
+            goal_keys,
+            map_path=map_path,
+            out=work / f"emulated{suffix}",
+            seed=args.seed,
+            max_seconds=MAX_GOAL_S,
+            params=params,
+            force=True,
+            command="experiments/robot/emulated_goals.py",
+        )
+        emu_wall = time.perf_counter() - t0
 
-    s_in, s_emu = summarise(inproc), emu["summary"]
+    s_in = summarise(inproc) if inproc else {}
+    s_emu = emu.get("summary", {})
     doc: dict[str, Any] = {
         "config": {
             "scenario": "office",
-            "map": "oracle_maps(office) over the whole route",
+            "map": str(args.map)
+            if args.map is not None
+            else "oracle_maps(office) over the whole route"
+            + (", ORB appearances from the keyframes' rendered views" if rendered else ""),
+            "camera": args.camera,
+            "runs": sorted(runs),
             "n_goals": len(goal_keys),
             "goal_keys": goal_keys,
             "max_goal_s": MAX_GOAL_S,
@@ -148,14 +178,14 @@ def main(argv: list[str] | None = None) -> int:
             "goals": emu.get("goals"),
         },
     }
-    write_json(args.out / "emulated_goals.json", doc)
+    write_json(args.out / f"emulated_goals{suffix}.json", doc)
     rows = ["| figure | in-process simulation | emulated Koala |", "|---|---|---|"]
     for k in KEYS:
         rows.append(f"| {k} | {s_in.get(k)} | {s_emu.get(k)} |")
     lat = emu.get("latency") or {}
     rows.append(f"| wall time, s | {inproc_wall:.0f} | {emu_wall:.0f} |")
     atomic_write_text(
-        args.out / "emulated_goals.md",
+        args.out / f"emulated_goals{suffix}.md",
         "\n".join(rows)
         + f"\n\nLatency (emulated, image to acknowledged wheel command): {to_jsonable(lat)}\n",
     )

@@ -745,7 +745,7 @@ CASES: list[tuple[str, list[str], Setup, str]] = [
         "robot drive from a real camera",
         ["robot", "--port", "emulate", "--camera", "0", "--map", "m.vsfgmap", "goto", "1"],
         _nothing,
-        "re-identification",
+        "real camera is not supported",
     ),
     (
         "robot unknown emulator dialect",

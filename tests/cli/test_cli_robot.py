@@ -279,3 +279,39 @@ def test_sigint_stops_the_robot_and_keeps_the_drive(
     # interrupted on the way: it had moved, and not yet arrived
     moved = np.hypot(*(np.asarray(doc["final_true_xyt"][:2]) - np.array([1.5, 6.0])))
     assert 0.01 < moved < 2.0
+
+
+@pytest.fixture(scope="module")
+def office_orb_map(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, MapSet]:
+    maps, _ = oracle_maps(load_scenario("office"), seed=0, max_seconds=30.0, appearance="orb")
+    path = save_maps(tmp_path_factory.mktemp("robot_orb") / "office_orb.vsfgmap", maps)
+    return path, maps
+
+
+def test_goto_from_rendered_pixels_on_the_emulator(
+    office_orb_map: tuple[Path, MapSet], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """``--camera render``: rendered views, the tracker and re-identification in the loop."""
+    path, maps = office_orb_map
+    out = tmp_path / "run"
+    argv = ["robot", "--port", "emulate", "--camera", "render", "--map", str(path)]
+    rc, _, err = _run([*argv, "--out", str(out), "goto", _pose_text(maps, 4)], capsys)
+    assert rc == 0, err
+    doc = json.loads((out / "robot.json").read_text())
+    g = doc["goals"][0]
+    assert g["status"] == "reached"
+    assert g["final_error_m"] < POS_TOL_M + 0.01  # corners found off the landmarks' centres
+    assert g["final_heading_error_deg"] < HEAD_TOL_DEG
+    fe = g["front_end"]
+    assert fe["frames"] > 0 and fe["frames_accepted"] > 0 and fe["observations"] > 0
+
+
+def test_render_camera_needs_a_map_with_appearances(
+    office_map: tuple[Path, MapSet], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    path, _ = office_map
+    argv = ["robot", "--port", "emulate", "--camera", "render", "--map", str(path)]
+    rc, _, err = _run([*argv, "--out", str(tmp_path / "run"), "goto", "4"], capsys)
+    assert rc == 2
+    assert "holds none" in err.strip().splitlines()[-1]
+    assert not (tmp_path / "run").exists()

@@ -294,9 +294,10 @@ def add_hardware_parsers(sub: Any) -> None:
         "--camera",
         default="sim",
         metavar="SRC",
-        help="sim (with --port emulate), none (--dry-run of the port alone), or an OpenCV "
-        "source: a device index, a video file or a URL (probed with --dry-run; driving from "
-        "real images is not built)",
+        help="sim (with --port emulate: the simulated feature camera), render (with --port "
+        "emulate: rendered pixels through the tracker and re-identification; the map needs "
+        "ORB appearances), none (--dry-run of the port alone), or an OpenCV source: a device "
+        "index, a video file or a URL (probed with --dry-run; driving with it is refused)",
     )
     p.add_argument(
         "--dialect",

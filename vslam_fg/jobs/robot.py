@@ -14,9 +14,13 @@ clock, moved by the scenario robot's physics, with ``faults`` injected for tests
 
 Cameras: ``none`` (``--dry-run`` of the port alone); ``sim`` (only with the emulator)
 images the scenario's world from the emulator's true pose
-(:class:`vslam_fg.pipeline.robot_source.EmulatorCamera`). An OpenCV source (a device index, a
-video file, a URL) can be probed; driving from real images in a saved map needs
-re-identification of the map's landmarks in the image, which is not built, so it is refused.
+(:class:`vslam_fg.pipeline.robot_source.EmulatorCamera`); ``render`` (only with the
+emulator) renders it as pixels
+(:class:`vslam_fg.pipeline.robot_source.EmulatorRenderedCamera`), which the tracker and
+re-identification against the map's ORB appearances turn into observations
+(``NavParams.camera = "rendered"``). An OpenCV source (a device index, a video file, a URL)
+can be probed; driving with a real camera is refused: the images path is the same, but it
+has never run on a real camera and robot here.
 
 Faults. The loop runs inside ``with driver:``: a :class:`~vslam_fg.errors.DeviceError`, any
 other exception or Ctrl-C leaves the block, which sends zero speeds (best effort: a robot
@@ -53,7 +57,13 @@ from vslam_fg.jobs.common import RunFolder, check_new_output, git_hash
 from vslam_fg.pipeline.goals import as_goal, summarise
 from vslam_fg.pipeline.navparams import NavParams
 from vslam_fg.pipeline.recorders import DatasetRecorder
-from vslam_fg.pipeline.robot_source import EmulatorCamera, LatencyRecorder, RobotSource
+from vslam_fg.pipeline.robot_source import (
+    EmulatorCamera,
+    EmulatorRenderedCamera,
+    LatencyRecorder,
+    RobotCamera,
+    RobotSource,
+)
 from vslam_fg.records import Dataset, Landmarks, RobotCalibration
 from vslam_fg.sim.scenario import RobotConfig, Scenario, load_scenario
 
@@ -63,11 +73,12 @@ FloatArray = NDArray[np.float64]
 
 EMULATE = "emulate"
 SIM_CAMERA = "sim"
+RENDER_CAMERA = "render"
 NO_CAMERA = "none"
 
 REID_MISSING = (
-    "navigating in a saved map from real images needs re-identification of the map's "
-    "landmarks in the image (not built); drive with --port emulate --camera sim, or probe "
+    "driving with a real camera is not supported yet (the images path has only run on "
+    "rendered views); drive with --port emulate --camera sim or --camera render, or probe "
     "this camera with --dry-run"
 )
 
@@ -153,9 +164,10 @@ def _scenario(scenario: Scenario | str | Path) -> Scenario:
 
 
 def _check_camera(port: PortSpec, camera: str) -> None:
-    if camera == SIM_CAMERA and not port.emulated:
+    if camera in (SIM_CAMERA, RENDER_CAMERA) and not port.emulated:
         raise ConfigError(
-            "--camera sim images the emulator's world from its true pose: only with --port emulate"
+            f"--camera {camera} images the emulator's world from its true pose: only with "
+            "--port emulate"
         )
 
 
@@ -165,6 +177,18 @@ def _sim_camera(sc: Scenario, robot: RobotConfig, emu: KoalaEmulator, seed: int)
     rng = np.random.default_rng(seed).spawn(2)[1]
     cam = SimCamera(sc.world, robot.camera, robot.mount, sc.features, robot.pixel_noise, rng)
     return EmulatorCamera(emu, cam)
+
+
+def _render_camera(sc: Scenario, robot: RobotConfig, emu: KoalaEmulator) -> EmulatorRenderedCamera:
+    from vslam_fg.pipeline.sources import RenderedCamera
+
+    rendered = RenderedCamera(
+        sc.world,
+        robot.camera,
+        robot.mount,
+        max_incidence_deg=sc.features.max_incidence_deg,
+    )
+    return EmulatorRenderedCamera(emu, rendered)
 
 
 def robot_dry_run(
@@ -230,11 +254,14 @@ def robot_dry_run(
             emu.close()
     if camera == NO_CAMERA:
         out["camera"] = None
-    elif camera == SIM_CAMERA:
+    elif camera in (SIM_CAMERA, RENDER_CAMERA):
         out["camera"] = {
-            "camera": "sim",
-            "what": "the simulated camera imaging the scenario's world from the emulator's "
-            "true pose",
+            "camera": camera,
+            "what": (
+                "the simulated camera imaging the scenario's world from the emulator's true pose"
+                if camera == SIM_CAMERA
+                else "the scenario's world rendered as pixels from the emulator's true pose"
+            ),
             "width_px": robot.camera.width_px,
             "height_px": robot.camera.height_px,
             "rate_hz": robot.camera_rate_hz,
@@ -297,7 +324,8 @@ def robot_goto_job(
 
     Args:
         port: the robot (:func:`parse_port`).
-        camera: ``sim`` (with the emulator); a real camera is refused (module docstring).
+        camera: ``sim`` or ``render`` (with the emulator); a real camera is refused (module
+            docstring).
         goals_xyt: keyframe keys or ``(x_m, y_m, theta_rad)`` poses, in order.
         map_path: the saved map to localise in.
         out: output folder (``robot.json``, ``run.json``, ``run.log``, ``drive/``).
@@ -328,7 +356,7 @@ def robot_goto_job(
     _check_camera(port, camera)
     if camera == NO_CAMERA:
         raise ConfigError("--camera none: navigating in a map needs a camera")
-    if camera != SIM_CAMERA:
+    if camera not in (SIM_CAMERA, RENDER_CAMERA):
         raise ConfigError(f"--camera {camera}: {REID_MISSING}")
     if faults and not port.emulated:
         raise ConfigError("--fault injects faults into the emulator: only with --port emulate")
@@ -336,13 +364,23 @@ def robot_goto_job(
         raise ConfigError("give at least one goal")
     sc = _scenario(scenario)
     robot = sc.robots[0]
-    p = dataclasses.replace(params or NavParams(), max_duration_s=float(max_seconds))
+    p = dataclasses.replace(
+        params or NavParams(),
+        max_duration_s=float(max_seconds),
+        camera="rendered" if camera == RENDER_CAMERA else "features",
+    )
     link = KoalaLinkParams(deadline_s=deadline_s)
     fault_list = [parse_fault(f, retries=link.retries) for f in faults]
     rate = float(rate_hz) if rate_hz is not None else robot.odometry_rate_hz
     if not (math.isfinite(rate) and rate > 0):
         raise ConfigError(f"the control rate must be positive, got {rate}")
     maps = load_maps(map_path)
+    if camera == RENDER_CAMERA and not maps.features.appearance.any():
+        raise ConfigError(
+            f"{map_path}: --camera render re-identifies the map's landmarks by appearance, but "
+            "this map holds none; build it from images (vslam-fg replay DATASET --frontend "
+            "images --map-out MAP)"
+        )
     goals = [as_goal(maps, {}, g) for g in goals_xyt]
     run = RunFolder(out, command=command, force=force, inputs=(map_path,))
     run.check()
@@ -422,7 +460,14 @@ def _drive(
             calib = RobotCalibration(
                 camera=robot.camera, mount=robot.mount, wheels=driver.units.wheels
             )
-            cam = _sim_camera(sc, robot, emu, seed) if emu is not None else None
+            cam: RobotCamera | None = None
+            if emu is not None:
+                rendered = params.camera == "rendered"
+                cam = (
+                    _render_camera(sc, robot, emu)
+                    if rendered
+                    else _sim_camera(sc, robot, emu, seed)
+                )
             source = RobotSource(
                 driver,
                 cam,

@@ -33,10 +33,12 @@ Cameras (:class:`RobotCamera`):
   from the emulator's *true* pose at the moment of the grab -- what a camera on the robot
   does. That pose reaches nobody but the camera and, as ``truth_xyt``, the recorders (for
   scoring); never the estimator or the controller.
-* A real camera (:class:`vslam_fg.hardware.camera.VideoCamera`) gives images, not map ids:
-  navigating in a saved map from them needs re-identification of the map's landmarks in the
-  image, which is not built. ``vslam-fg robot`` probes such a camera (``--dry-run``) but
-  refuses to drive with it.
+* :class:`EmulatorRenderedCamera`: the same grab as pixels -- the world rendered from the
+  emulator's true pose (:class:`vslam_fg.pipeline.sources.RenderedCamera`, no motion blur:
+  the emulator gives no velocity) -- an :class:`~vslam_fg.pipeline.events.ImageFrame` that
+  the navigation's images front end (tracker, re-identification) turns into observations.
+* A real camera (:class:`vslam_fg.hardware.camera.VideoCamera`) is probed by ``vslam-fg
+  robot --dry-run``; driving with it is refused (untried: no robot here).
 
 :class:`LatencyRecorder` measures image arrival -> the next wheel command acknowledged by the
 robot (wall time), the loop's reaction time to an image.
@@ -59,8 +61,9 @@ from vslam_fg.hardware.koala import KoalaDriver, WheelAngles
 from vslam_fg.models.noise import WheelNoise
 from vslam_fg.models.odometry import steps_from_wheel_angles
 from vslam_fg.models.unicycle import Command
-from vslam_fg.pipeline.events import Event, OdometryEvent
+from vslam_fg.pipeline.events import ImageFrame, OdometryEvent, SourceEvent
 from vslam_fg.pipeline.loop import RawReadings, Tick
+from vslam_fg.pipeline.sources import RenderedCamera
 from vslam_fg.sim.sensors import SimCamera
 
 log = logging.getLogger(__name__)
@@ -70,10 +73,10 @@ Clock = Callable[[], int]
 
 
 class RobotCamera(Protocol):
-    """A camera on the robot that gives observations of map landmarks."""
+    """A camera on the robot: observations of map landmarks, or an image for the front end."""
 
-    def observe(self, t_ns: int) -> PixelObservations:
-        """Take an image now and return its observations, dated ``t_ns``."""
+    def observe(self, t_ns: int) -> PixelObservations | ImageFrame:
+        """Take an image now and return it (or its observations), dated ``t_ns``."""
         ...
 
 
@@ -93,6 +96,23 @@ class EmulatorCamera:
         """Image the world from the emulator's true pose now."""
         frame = self.camera.observe(t_ns, self.emulator.true_pose_xyt())
         return PixelObservations(t_ns=frame.t_ns, track_id=frame.track_id, uv_px=frame.uv_px)
+
+
+class EmulatorRenderedCamera:
+    """The emulated robot's camera as pixels (module docstring).
+
+    Args:
+        emulator: the emulated robot (its true pose is read at each grab).
+        rendered: the renderer of the scenario's world.
+    """
+
+    def __init__(self, emulator: KoalaEmulator, rendered: RenderedCamera) -> None:
+        self.emulator = emulator
+        self.rendered = rendered
+
+    def observe(self, t_ns: int) -> ImageFrame:
+        """Render the world from the emulator's true pose now."""
+        return self.rendered.grab(t_ns, self.emulator.true_pose_xyt(), (0.0, 0.0))
 
 
 class RobotSource:
@@ -192,7 +212,7 @@ class RobotSource:
             t0_ns * 1e-9 * self.camera_rate_hz + 1e-9
         )
 
-    def step(self, command: Command | None) -> Sequence[Event] | None:
+    def step(self, command: Command | None) -> Sequence[SourceEvent] | None:
         """Send ``command`` (None: stand still), wait for the tick's end, read; return events.
 
         Raises:
@@ -204,7 +224,7 @@ class RobotSource:
             self.fault_t_ns = self._clock()
             raise
 
-    def _step(self, command: Command | None) -> Sequence[Event]:
+    def _step(self, command: Command | None) -> Sequence[SourceEvent]:
         v, w = (0.0, 0.0) if command is None else (command.v_mps, command.w_radps)
         self.driver.set_velocity(v, w)
         t_cmd = self._clock()
@@ -218,7 +238,7 @@ class RobotSource:
             self.driver.units.wheels,
             self.odometry_noise,
         )
-        events: list[Event] = [
+        events: list[SourceEvent] = [
             OdometryEvent(
                 t0_ns=t0,
                 t1_ns=t1,
@@ -230,10 +250,12 @@ class RobotSource:
         image: PixelObservations | None = None
         t_img: int | None = None
         if self.camera is not None and self._camera_due(t0, t1):
-            image = self.camera.observe(t1)
+            grab = self.camera.observe(t1)
             t_img = self._clock()
             self.n_images += 1
-            events.append(image)
+            events.append(grab)
+            # a recording keeps tracked features; rendered frames are not written
+            image = grab if isinstance(grab, PixelObservations) else None
         if truth is not None and self._last_truth is not None:
             self.path_length_m += float(np.hypot(*(truth[:2] - self._last_truth[:2])))
         self._last_truth = truth
