@@ -115,9 +115,14 @@ def build_maps(
         if patch is not None and patch.shape[0] == size:
             appearance[r] = patch
             n_app += 1
+    fit = _fit_budget(maps, landmarks.id, [c[3][0] for c in chosen], feats)
     lm = maps.add_landmarks(
-        landmark_id=landmarks.id, xyz_m=landmarks.xyz_m, cov=landmarks.cov, appearance=appearance
+        landmark_id=landmarks.id[fit],
+        xyz_m=landmarks.xyz_m[fit],
+        cov=landmarks.cov[fit],
+        appearance=appearance[fit],
     )
+    n_over_budget = int((~fit).sum())
     known = {int(i) for i in np.asarray(lm.inserted).tolist()}
     n_kf = 0
     n_thumbs = 0
@@ -137,13 +142,57 @@ def build_maps(
             n_thumbs += int(image is not None)
     report = {
         "landmarks_inserted": int(lm.inserted.shape[0]),
-        "landmarks_rejected": int(lm.rejected.shape[0]),
+        "landmarks_rejected": int(lm.rejected.shape[0]) + n_over_budget,
+        "landmarks_over_budget": n_over_budget,
         "keyframes_inserted": n_kf,
         "keyframes_offered": int(keyframes.t_ns.shape[0]),
         "thumbnails": n_thumbs,
         "appearances": n_app,
     }
     return maps, report
+
+
+#: each keyframe's most observed landmarks kept first when the feature map is over budget
+KEYFRAME_COVER = 24
+
+
+def _fit_budget(maps: MapSet, ids: Any, keyframe_ids: list[Any], feats: Any) -> NDArray[np.bool_]:
+    """Choose the landmarks that fit the feature map's budget, keeping every keyframe usable.
+
+    Under the budget every landmark is kept. Over it, the landmarks are ranked by: among the
+    ``KEYFRAME_COVER`` most observed landmarks of some keyframe, then the number of keyframes
+    that see them, then their observation count (ids break ties), and the best that fit are
+    kept. Ranking at insertion time, before the keyframes exist, would otherwise see no
+    observers and thin by id order (the oldest tracks first), emptying the first keyframes.
+
+    Returns:
+        (K,) True for the landmarks to insert.
+    """
+    lid = np.asarray(ids, np.int64).reshape(-1)
+    cap = maps.params.budget.feature_bytes_max // maps.features.row_nbytes
+    keep = np.ones(lid.shape[0], dtype=bool)
+    if lid.shape[0] <= cap:
+        return keep
+    n_obs = np.zeros(lid.shape[0], np.int64)
+    if feats is not None and feats.track_id.shape[0]:
+        u, c = np.unique(feats.track_id, return_counts=True)
+        pos = np.clip(np.searchsorted(u, lid), 0, max(u.shape[0] - 1, 0))
+        n_obs = np.where(u[pos] == lid, c[pos], 0)
+    order = np.argsort(lid)
+    row = {int(i): int(r) for i, r in zip(lid[order].tolist(), order.tolist(), strict=True)}
+    n_kf = np.zeros(lid.shape[0], np.int64)
+    cover = np.zeros(lid.shape[0], dtype=bool)
+    for kf_ids in keyframe_ids:
+        rows = np.array([row[int(i)] for i in kf_ids.tolist() if int(i) in row], np.int64)
+        if not rows.shape[0]:
+            continue
+        n_kf[rows] += 1
+        best = rows[np.lexsort((lid[rows], -n_obs[rows]))[:KEYFRAME_COVER]]
+        cover[best] = True
+    rank = np.lexsort((lid, -n_obs, -n_kf, ~cover))
+    keep[:] = False
+    keep[rank[:cap]] = True
+    return keep
 
 
 def appearance_patch(image: Any, uv_px: Any, *, half_px: int = 6) -> Any:
