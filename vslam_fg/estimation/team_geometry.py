@@ -2,7 +2,9 @@
 
 This module owns the range-bearing factor of a sensor with a constant offset, estimated with
 the team (:func:`range_bearing_bias_error`, its residual and Jacobians, and
-:func:`range_bearing_bias_factor`, the GTSAM ``CustomFactor``), and the plane geometry the
+:func:`range_bearing_bias_factor`, the GTSAM ``CustomFactor``), the factor of a sensor whose
+range error grows with the bearing (:func:`range_model_error`, :func:`range_model_factor`;
+:class:`~vslam_fg.estimation.team_types.RangeModelParams`), and the plane geometry the
 unknown-start alignment uses: a pose interpolated between keyframes (:func:`interp_pose`) and
 the point a sighting lands on (:func:`sighting_end_point`); and the gate of a sighting
 against the current estimate (:func:`sighting_residual`, :func:`sighting_gate_d2`).
@@ -93,6 +95,94 @@ def range_bearing_bias_factor(
     return gtsam.CustomFactor(noise, [pose_key, point_key, bias_key], error)
 
 
+def range_model_error(
+    pose_xyt: FloatArray,
+    point_xy: FloatArray,
+    calib: FloatArray,
+    bearing_rad: float,
+    range_m: float,
+    ref_bearing_rad: float,
+) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+    """Residual of a range-bearing measurement whose range error depends on the bearing.
+
+    The predicted measurement of landmark ``l`` from pose ``x`` is
+
+    ``(bearing(x, l) + c0, range(x, l) * (1 + c1 + c2 * (b^2 - b_ref^2)))``
+
+    with ``c = calib`` the robot's calibration (bearing offset rad, range scale offset,
+    quadratic coefficient per rad^2), ``b = bearing_rad`` the *measured* bearing (a known
+    regressor of the factor, so the model term adds no pose Jacobian) and
+    ``b_ref = ref_bearing_rad`` the bearing at which the range scale is ``1 + c1``. The
+    residual is the prediction minus the measurement (bearing wrapped).
+
+    Args:
+        pose_xyt: (3,) ``world_T_robot``.
+        point_xy: (2,) landmark, world frame.
+        calib: (3,) the robot's calibration ``(c0, c1, c2)``.
+        bearing_rad: measured bearing, radians.
+        range_m: measured range, metres.
+        ref_bearing_rad: the model's reference bearing, radians.
+
+    Returns:
+        The (2,) residual and its Jacobians: (2, 3) in the Pose2 tangent (body-frame
+        ``(vx, vy, omega)``, gtsam's convention), (2, 2) in the point, (2, 3) in ``calib``.
+    """
+    c, s = math.cos(float(pose_xyt[2])), math.sin(float(pose_xyt[2]))
+    wx, wy = float(point_xy[0] - pose_xyt[0]), float(point_xy[1] - pose_xyt[1])
+    dx, dy = c * wx + s * wy, -s * wx + c * wy
+    r2 = dx * dx + dy * dy
+    r = math.sqrt(r2)
+    q = bearing_rad * bearing_rad - ref_bearing_rad * ref_bearing_rad
+    f = 1.0 + float(calib[1]) + float(calib[2]) * q
+    e = np.array(
+        [
+            float(wrap_angle(math.atan2(dy, dx) + float(calib[0]) - bearing_rad)),
+            r * f - range_m,
+        ]
+    )
+    h_pose = np.array([[dy / r2, -dx / r2, -1.0], [-f * dx / r, -f * dy / r, 0.0]])
+    rt = np.array([[c, s], [-s, c]])  # R^T
+    h_point = np.array([[-dy / r2, dx / r2], [f * dx / r, f * dy / r]]) @ rt
+    h_calib = np.array([[1.0, 0.0, 0.0], [0.0, r, r * q]])
+    return e, h_pose, h_point, h_calib
+
+
+def range_model_factor(
+    pose_key: int,
+    point_key: int,
+    calib_key: int,
+    bearing_rad: float,
+    range_m: float,
+    ref_bearing_rad: float,
+    noise: gtsam.noiseModel.Base,
+) -> gtsam.CustomFactor:
+    """Return a range-bearing factor on (Pose2, Point2, robot range model Vector3).
+
+    See :func:`range_model_error`. A Python ``CustomFactor`` (about 100x slower to
+    linearise than a native factor): a five-robot MR.CLAM team takes about 1.5x longer.
+    """
+    b, r, ref = float(bearing_rad), float(range_m), float(ref_bearing_rad)
+
+    def error(
+        this: gtsam.CustomFactor, values: gtsam.Values, jac: list[FloatArray] | None
+    ) -> FloatArray:
+        k = this.keys()
+        pose = values.atPose2(k[0])
+        e, hp, hl, hc = range_model_error(
+            np.array([pose.x(), pose.y(), pose.theta()]),
+            np.asarray(values.atPoint2(k[1]), np.float64),
+            np.asarray(values.atVector(k[2]), np.float64),
+            b,
+            r,
+            ref,
+        )
+        if jac is not None:
+            jac[0], jac[1], jac[2] = hp, hl, hc
+        return e
+
+    return gtsam.CustomFactor(noise, [pose_key, point_key, calib_key], error)
+
+
 def interp_pose(t_kf: IntArray, poses: FloatArray, t_ns: int) -> FloatArray:
     """Interpolate keyframe poses (K, 3) at ``t_ns`` (linear in x, y; shortest arc in theta)."""
     if t_kf.shape[0] == 1 or t_ns <= t_kf[0]:
@@ -116,6 +206,8 @@ __all__ = [
     "interp_pose",
     "range_bearing_bias_error",
     "range_bearing_bias_factor",
+    "range_model_error",
+    "range_model_factor",
     "sighting_end_point",
 ]
 
