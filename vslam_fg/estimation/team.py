@@ -35,15 +35,20 @@ Starts:
   sightings fix it), and the sightings buffered meanwhile become factors. When no robot has a
   known start, the first robot's frame is the world. No groundtruth is read.
 
+Sensor models: with ``range_model.enabled`` (:class:`RangeModelParams`) every robot's
+range-bearing factors carry its own calibration variable (``c`` key: bearing offset, range
+scale, range error growing with the bearing squared), estimated with the team; with
+``calibrate_sensors``, a bearing and a range offset instead.
+
 Robustness: as :class:`~vslam_fg.estimation.isam2.Isam2Estimator` (gated projection factors,
 the team's bookkeeping graph and values, a rebuild when ``ISAM2.update`` raises, first with
 and then without the step's landmark and sighting factors; counted in :attr:`rebuilds`).
 
 The smoother is split by concept: ``estimation/team_types.py`` holds its parameters, inputs
-and records, ``estimation/team_geometry.py`` the range-bearing factor with a sensor offset and
-the alignment's geometry. This module holds :class:`TeamEstimator` and :class:`TeamMember`
-and re-exports the public names of the others, so ``vslam_fg.estimation.team`` stays the
-entry point.
+and records, ``estimation/team_geometry.py`` the range-bearing factors with a sensor
+calibration (offsets, or the range model) and the alignment's geometry. This module holds
+:class:`TeamEstimator` and :class:`TeamMember` and re-exports the public names of the others,
+so ``vslam_fg.estimation.team`` stays the entry point.
 """
 
 from __future__ import annotations
@@ -85,6 +90,8 @@ from vslam_fg.estimation.team_geometry import (
     interp_pose,
     range_bearing_bias_error,
     range_bearing_bias_factor,
+    range_model_error,
+    range_model_factor,
     sighting_end_point,
     sighting_gate_d2,
     sighting_residual,
@@ -96,6 +103,7 @@ from vslam_fg.estimation.team_types import (
     IntArray,
     MemberSpec,
     PendingRobot,
+    RangeModelParams,
     Sighting,
     SightingMark,
     SightingParams,
@@ -211,7 +219,23 @@ class TeamEstimator:
         m = self.members[robot]
         keys = KeyScheme(robot=robot, shared_landmarks=True)
         factory = None
-        if self.params.calibrate_sensors:
+        rm = self.params.range_model
+        if rm.enabled:
+            ck = keys.calibration()
+            self._core.add(
+                gtsam.PriorFactorVector(
+                    ck, np.zeros(3), gtsam.noiseModel.Diagonal.Sigmas(rm.prior_sigmas())
+                )
+            )
+            self._core_values.insert(ck, np.zeros(3))
+            ref = float(rm.ref_bearing_rad)
+
+            def factory(
+                xk: int, lk: int, b: float, r: float, noise: gtsam.noiseModel.Base
+            ) -> gtsam.NonlinearFactor:
+                return range_model_factor(xk, lk, ck, b, r, ref, noise)
+
+        elif self.params.calibrate_sensors:
             ck = keys.calibration()
             p = self.params
             self._core.add(
@@ -241,8 +265,14 @@ class TeamEstimator:
         )
 
     def calibrations(self) -> dict[int, FloatArray]:
-        """Return each robot's estimated sensor offsets (bearing rad, range m), if estimated."""
-        if not self.params.calibrate_sensors or self._isam.size() == 0:
+        """Return each robot's estimated sensor calibration, if the team estimates one.
+
+        With ``calibrate_sensors``: (2,) bearing offset (rad) and range offset (m); with
+        ``range_model.enabled``: (3,) bearing offset (rad), range scale offset and quadratic
+        coefficient (per rad^2), :class:`RangeModelParams`.
+        """
+        p = self.params
+        if not (p.calibrate_sensors or p.range_model.enabled) or self._isam.size() == 0:
             return {}
         values = self._estimate_values()
         out = {}
@@ -857,6 +887,7 @@ class TeamMember:
 __all__ = [
     "Aligner",
     "MemberSpec",
+    "RangeModelParams",
     "SightingParams",
     "SightingRecord",
     "TeamEstimator",
@@ -864,5 +895,7 @@ __all__ = [
     "TeamParams",
     "range_bearing_bias_error",
     "range_bearing_bias_factor",
+    "range_model_error",
+    "range_model_factor",
     "sighting_counts",
 ]

@@ -1,7 +1,8 @@
 """The parameters, inputs and records of the team smoother (``estimation/team.py``).
 
 This module owns what the team smoother is configured with and reports: the robot-to-robot
-factor parameters (:class:`SightingParams`), :class:`TeamParams`, a robot of the team
+factor parameters (:class:`SightingParams`), the per-robot range model
+(:class:`RangeModelParams`), :class:`TeamParams`, a robot of the team
 (:class:`MemberSpec`), the unknown-start alignment hook (:data:`Aligner`), the record of a
 sighting (:class:`SightingRecord`, counted by :func:`sighting_counts`), and the buffers the
 smoother keeps for sightings and for an unknown-start robot before its alignment
@@ -97,6 +98,61 @@ class SightingParams:
 
 
 @dataclass(frozen=True, kw_only=True)
+class RangeModelParams:
+    """A range-bearing sensor whose range error depends on the bearing, estimated per robot.
+
+    Each robot of the team gets a calibration variable ``c = (c0, c1, c2)``: its bearing
+    offset (rad), its range scale offset and the coefficient of the bearing squared
+    (per rad^2). A landmark at range ``r`` and bearing ``beta`` from the robot is predicted
+    at bearing ``beta + c0`` and range ``r * (1 + c1 + c2 * (b^2 - ref_bearing_rad^2))``,
+    ``b`` the measured bearing (:func:`~vslam_fg.estimation.team_geometry.range_model_error`).
+
+    Why: MR.CLAM's ranges come from the apparent size of a barcode in the image and read
+    short towards the edges of the field of view, about like the depth ``r cos(b)`` (the
+    residuals of single-robot SLAM show it without groundtruth). Alone, a robot's map
+    absorbs this error, since it sees each landmark at its own spread of bearings; in a team
+    graph the robots' maps disagree, and the shared landmarks pull every robot towards the
+    others' errors. The shape ``c2`` is determined by the geometry (one landmark seen at
+    several bearings); the common range scale is not (the odometry, commanded velocity,
+    is itself biased), so ``c1`` has a tight prior: the ranges keep their nominal scale at
+    ``ref_bearing_rad`` and robots may differ from it by about ``prior_std_scale``.
+
+    Attributes:
+        enabled: estimate the range model (replaces the plain range-bearing factor of every
+            robot in the team graph; a single-robot estimator is not affected).
+        ref_bearing_rad: the bearing at which the range scale is nominal, radians (about
+            the RMS bearing of the sightings, so that the model leaves the mean scale alone:
+            0.300 rad over MR.CLAM dataset 6's sightings, from the measurements only).
+        prior_std_bearing_rad: prior std of a robot's bearing offset ``c0`` about 0, rad.
+        prior_std_scale: prior std of its range scale offset ``c1`` about 0 (a fraction).
+        prior_std_quadratic_per_rad2: prior std of ``c2`` about 0, per rad^2 (weak: the
+            depth-like range of a camera has ``c2 = -0.5``).
+    """
+
+    enabled: bool = False
+    ref_bearing_rad: float = 0.30
+    prior_std_bearing_rad: float = 0.02
+    prior_std_scale: float = 0.005
+    prior_std_quadratic_per_rad2: float = 1.0
+
+    def __post_init__(self) -> None:
+        for name in ("prior_std_bearing_rad", "prior_std_scale", "prior_std_quadratic_per_rad2"):
+            v = float(getattr(self, name))
+            if not (v > 0 and math.isfinite(v)):
+                raise ConfigError(f"range_model.{name} must be positive and finite, got {v}")
+        if not (0 <= float(self.ref_bearing_rad) < math.pi and math.isfinite(self.ref_bearing_rad)):
+            raise ConfigError(
+                f"range_model.ref_bearing_rad must be in [0, pi), got {self.ref_bearing_rad}"
+            )
+
+    def prior_sigmas(self) -> FloatArray:
+        """Return the (3,) prior stds of ``(c0, c1, c2)``."""
+        return np.array(
+            [self.prior_std_bearing_rad, self.prior_std_scale, self.prior_std_quadratic_per_rad2]
+        )
+
+
+@dataclass(frozen=True, kw_only=True)
 class TeamParams:
     """Parameters of the team smoother.
 
@@ -119,6 +175,9 @@ class TeamParams:
             others' observations of the same landmarks (alone, it is absorbed by its map).
         calibration_prior_std_rad: prior std of a robot's bearing offset about 0, radians.
         calibration_prior_std_m: prior std of its range offset about 0, metres.
+        range_model: a per-robot range model (bearing offset, range scale, range error
+            growing with the bearing) estimated with the team (:class:`RangeModelParams`);
+            it and ``calibrate_sensors`` exclude each other.
     """
 
     isam2: Isam2Params = field(default_factory=Isam2Params)
@@ -131,6 +190,7 @@ class TeamParams:
     calibrate_sensors: bool = False
     calibration_prior_std_rad: float = 0.02
     calibration_prior_std_m: float = 0.1
+    range_model: RangeModelParams = field(default_factory=RangeModelParams)
 
     def __post_init__(self) -> None:
         if not (self.unknown_prior_std_xy_m > 0 and self.unknown_prior_std_theta_rad > 0):
@@ -139,6 +199,11 @@ class TeamParams:
             raise ConfigError("align_every_keyframes must be >= 1 and min_align_points >= 2")
         if not (self.calibration_prior_std_rad > 0 and self.calibration_prior_std_m > 0):
             raise ConfigError("calibration prior stds must be > 0")
+        if self.calibrate_sensors and self.range_model.enabled:
+            raise ConfigError(
+                "calibrate_sensors (range and bearing offsets) and range_model.enabled "
+                "exclude each other: choose one sensor model"
+            )
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -242,6 +307,7 @@ __all__ = [
     "IntArray",
     "MemberSpec",
     "PendingRobot",
+    "RangeModelParams",
     "Sighting",
     "SightingMark",
     "SightingParams",

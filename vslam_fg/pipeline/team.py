@@ -141,8 +141,10 @@ class TeamRunRecord:
         align_log: the accepted alignments.
         unaligned: robots never placed in the team frame.
         rebuilds: iSAM2 rebuilds after failed updates.
-        calibrations: robot name -> its estimated sensor offsets (bearing rad, range m),
-            when the team estimates them (``TeamParams.calibrate_sensors``).
+        calibrations: robot name -> its estimated sensor calibration, when the team
+            estimates one: offsets (bearing rad, range m; ``TeamParams.calibrate_sensors``)
+            or the range model (bearing rad, range scale, per rad^2;
+            ``TeamParams.range_model``).
         step_times_s: solve times, seconds.
         wall_s: wall time of the run, seconds.
         duration_s: span of the data, seconds.
