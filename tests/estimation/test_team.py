@@ -311,3 +311,96 @@ def test_sighting_gate_known_answers() -> None:
     cov_a = np.diag([0.0, 0.0, 0.01**2])
     d2 = sighting_gate_d2(a, c, cov_a, zero, 0.05, 4.0, r_cov)
     assert d2 == pytest.approx(0.05**2 / (sb**2 + 0.01**2), rel=1e-5)
+
+
+def test_range_model_jacobians_match_finite_differences() -> None:
+    import gtsam
+    from gtsam.utils.numerical_derivative import (
+        numericalDerivative31,
+        numericalDerivative32,
+        numericalDerivative33,
+    )
+
+    from vslam_fg.estimation.team import range_model_error
+
+    pose = gtsam.Pose2(0.4, -0.3, 0.7)
+    point = np.array([2.1, 1.4])
+    calib = np.array([0.01, -0.02, -0.45])
+
+    def f(p: gtsam.Pose2, lm: np.ndarray, c: np.ndarray) -> np.ndarray:
+        return range_model_error(np.array([p.x(), p.y(), p.theta()]), lm, c, 0.3, 1.9, 0.25)[0]
+
+    _, hp, hl, hc = range_model_error(
+        np.array([pose.x(), pose.y(), pose.theta()]), point, calib, 0.3, 1.9, 0.25
+    )
+    np.testing.assert_allclose(hp, numericalDerivative31(f, pose, point, calib), atol=1e-7)
+    np.testing.assert_allclose(hl, numericalDerivative32(f, pose, point, calib), atol=1e-7)
+    np.testing.assert_allclose(hc, numericalDerivative33(f, pose, point, calib), atol=1e-7)
+    # with a zero calibration it is gtsam's own bearing-range residual
+    noise = gtsam.noiseModel.Unit.Create(2)
+    native = gtsam.BearingRangeFactor2D(1, 2, gtsam.Rot2(0.3), 1.9, noise)
+    v = gtsam.Values()
+    v.insert(1, pose)
+    v.insert(2, point)
+    e0 = range_model_error(
+        np.array([pose.x(), pose.y(), pose.theta()]), point, np.zeros(3), 0.3, 1.9, 0.25
+    )[0]
+    np.testing.assert_allclose(native.unwhitenedError(v), e0, atol=1e-12)
+
+
+#: the depth-like range of a camera: range * (1 - 0.5 (b^2 - b_ref^2)), b_ref = REF_BEARING
+DEPTH_QUADRATIC = -0.5
+REF_BEARING = 0.3
+#: how close the team must find each robot's quadratic coefficient, per rad^2
+QUADRATIC_TOL = 0.05
+#: ... and its range scale offset (the truth is 0)
+SCALE_TOL = 0.01
+#: ... and a bearing offset of 1 deg, radians
+BEARING_OFFSET_TOL = math.radians(0.3)
+
+
+def test_a_bearing_dependent_range_error_is_found_in_the_team(team3) -> None:  # type: ignore[no-untyped-def]
+    """Every robot's ranges read like a camera's depth (short off-axis), robot r1's bearings
+    1 deg left: the team's range model finds the coefficient, the scale and the offset, and
+    every robot's trajectory is better than in the team graph without the model."""
+    from vslam_fg.estimation.team import RangeModelParams
+
+    inputs, truths, _ = team3
+    biased_inputs = []
+    for i, inp in enumerate(inputs):
+        off = math.radians(1.0) if i == 1 else 0.0
+        obs = [
+            RangeBearingObservations(
+                t_ns=o.t_ns,
+                landmark_id=o.landmark_id,
+                range_m=o.range_m * (1 + DEPTH_QUADRATIC * (o.bearing_rad**2 - REF_BEARING**2)),
+                bearing_rad=o.bearing_rad + off,
+            )
+            for o in inp.observations
+        ]
+        biased_inputs.append(replace(inp, observations=obs))
+    plain = run_team(biased_inputs, [], params=TeamParams(isam2=PARAMS))
+    model = RangeModelParams(enabled=True, ref_bearing_rad=REF_BEARING)
+    fitted = run_team(biased_inputs, [], params=TeamParams(isam2=PARAMS, range_model=model))
+    assert fitted.rebuilds == 0
+    for i, name in enumerate(["r0", "r1", "r2"]):
+        c = fitted.calibrations[name]
+        assert c.shape == (3,)
+        assert c[2] == pytest.approx(DEPTH_QUADRATIC, abs=QUADRATIC_TOL)
+        assert c[1] == pytest.approx(0.0, abs=SCALE_TOL)
+        # the prediction adds c0 to the true bearing: a reading 1 deg left is c0 = +1 deg
+        want = math.radians(1.0) if i == 1 else 0.0
+        assert c[0] == pytest.approx(want, abs=BEARING_OFFSET_TOL)
+        e_plain = _ate(plain.records[i].smoothed, truths[i])
+        e_fit = _ate(fitted.records[i].smoothed, truths[i])
+        assert e_fit < e_plain
+
+
+def test_the_range_model_and_the_offsets_exclude_each_other() -> None:
+    from vslam_fg.errors import ConfigError
+    from vslam_fg.estimation.team import RangeModelParams
+
+    with pytest.raises(ConfigError, match="exclude each other"):
+        TeamParams(calibrate_sensors=True, range_model=RangeModelParams(enabled=True))
+    with pytest.raises(ConfigError, match="prior_std_scale"):
+        RangeModelParams(prior_std_scale=0.0)
