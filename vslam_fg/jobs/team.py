@@ -17,6 +17,7 @@ runs and shared maps in ``jobs/team_scoring.py``; their public names are re-expo
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import platform
 from contextlib import nullcontext
@@ -74,16 +75,34 @@ def default_team_params(
     """Return the team parameters of a replay configuration.
 
     The iSAM2 and graph parameters are the configuration's; a robot-to-robot sighting gets
-    the landmark range and bearing stds of ``config.isam2.graph`` under a Cauchy loss; with
-    ``calibrate`` each robot's range-bearing offsets are estimated with the team.
+    the landmark range and bearing stds of ``config.isam2.graph`` under a Cauchy loss; the
+    per-robot range model is ``config.range_model``. With ``calibrate`` each robot's
+    range-bearing offsets are estimated with the team instead (the offsets model replaces
+    the range model: the two exclude each other).
     """
     g = config.isam2.graph
+    rm = config.range_model
+    if calibrate and rm.enabled:
+        log.info("calibrate: range and bearing offsets replace the configuration's range model")
+        rm = dataclasses.replace(rm, enabled=False)
     return TeamParams(
         isam2=config.isam2,
         sightings=SightingParams(range_std_m=g.range_std_m, bearing_std_rad=g.bearing_std_rad),
         use_sightings=use_sightings,
         calibrate_sensors=calibrate,
+        range_model=rm,
     )
+
+
+def _calibration_doc(c: FloatArray) -> dict[str, float]:
+    """Name a robot's estimated sensor calibration (offsets (2,) or the range model (3,))."""
+    if c.shape[0] == 3:
+        return {
+            "bearing_offset_deg": float(np.degrees(c[0])),
+            "range_scale_offset": float(c[1]),
+            "range_quadratic_per_rad2": float(c[2]),
+        }
+    return {"bearing_offset_deg": float(np.degrees(c[0])), "range_offset_m": float(c[1])}
 
 
 def _baselines(
@@ -351,10 +370,7 @@ def team_replay_job(
             "admitted_t_ns": res.admitted_t_ns,
             "unaligned": res.unaligned,
             "rebuilds": res.rebuilds,
-            "calibrations": {
-                k: {"bearing_offset_deg": float(np.degrees(v[0])), "range_offset_m": float(v[1])}
-                for k, v in res.calibrations.items()
-            },
+            "calibrations": {k: _calibration_doc(v) for k, v in res.calibrations.items()},
             "team_wall_s": res.wall_s,
             "team_duration_s": res.duration_s,
             "team_realtime_factor": res.duration_s / res.wall_s if res.wall_s > 0 else None,

@@ -52,6 +52,12 @@ def _tracker_default() -> Any:
     return TrackerParams()
 
 
+def _range_model_default() -> Any:
+    from vslam_fg.estimation.team_types import RangeModelParams
+
+    return RangeModelParams()
+
+
 def _lms_default() -> Any:
     from vslam_fg.estimation.lms import LmsParams
 
@@ -71,6 +77,8 @@ class ReplayConfig:
         isam2: iSAM2 parameters (``Isam2Params``); batch builds the same graph.
         ekf: EKF parameters (``EkfParams``).
         lms: least-squares localisation parameters (``LmsParams``).
+        range_model: the per-robot range model a team graph estimates (``RangeModelParams``,
+            TOML ``[range_model]``; team replays only, the single-robot back ends ignore it).
         tracker: the images front end's tracker (``TrackerParams``; TOML ``[tracker]`` with
             ``[tracker.detect]``, ``[tracker.flow]``, ``[tracker.reject]``,
             ``[tracker.descriptor]``).
@@ -90,6 +98,7 @@ class ReplayConfig:
     isam2: Any = field(default_factory=_isam2_default)
     ekf: Any = field(default_factory=_ekf_default)
     lms: Any = field(default_factory=_lms_default)
+    range_model: Any = field(default_factory=_range_model_default)
     tracker: Any = field(default_factory=_tracker_default)
     batch_max_iterations: int = 100
     batch_init: Literal["isam2", "dead_reckoning"] = "dead_reckoning"
@@ -101,13 +110,20 @@ def load_replay_config(name_or_path: str | Path | None) -> ReplayConfig:
     from vslam_fg.estimation.ekf_localization import EkfParams
     from vslam_fg.estimation.isam2 import Isam2Params
     from vslam_fg.estimation.lms import LmsParams
+    from vslam_fg.estimation.team_types import RangeModelParams
     from vslam_fg.perception.tracker import TrackerParams
 
     if name_or_path is None:
         name_or_path = "default"
     text, origin = resolve_toml(name_or_path, "vslam_fg.pipeline", "configs")
     table = parse_toml(text, origin)
-    sub = {"isam2": Isam2Params, "ekf": EkfParams, "lms": LmsParams, "tracker": TrackerParams}
+    sub = {
+        "isam2": Isam2Params,
+        "ekf": EkfParams,
+        "lms": LmsParams,
+        "tracker": TrackerParams,
+        "range_model": RangeModelParams,
+    }
     kwargs: dict[str, Any] = {}
     for key, value in table.items():
         if key in sub:
