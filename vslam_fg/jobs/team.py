@@ -111,16 +111,29 @@ def _baselines(
     config: ReplayConfig,
     rate_hz: float | None,
     progress: ProgressFactory | None,
+    params: TeamParams | None = None,
 ) -> tuple[dict[str, Any], dict[str, RunRecord]]:
-    """Each robot alone through iSAM2 on the same inputs (its known start)."""
+    """Each robot alone on the same inputs (its known start), with the team's sensor model.
+
+    Plain iSAM2 (:data:`SINGLE_ESTIMATOR`), unless the team estimates a per-robot sensor
+    model (``params.range_model`` or ``params.calibrate_sensors``): then each robot alone is a
+    team of one with the same parameters (no sightings), so that the comparison is between
+    one graph and several, not between two sensor models.
+    """
     scores: dict[str, Any] = {}
     recs: dict[str, RunRecord] = {}
+    own_model = params is not None and (params.range_model.enabled or params.calibrate_sensors)
     for inp in inputs:
         rd = inp.robot
-        est = make_estimator(SINGLE_ESTIMATOR, rd, config, dataset.landmarks)
         ctx = progress(f"{SINGLE_ESTIMATOR} {rd.name}") if progress else nullcontext(None)
         with ctx as bar:
-            rec = run_estimator(est, rd.name, inp.steps, inp.observations, progress=bar)
+            if own_model:
+                assert params is not None
+                alone = dataclasses.replace(params, use_sightings=False)
+                rec = run_team([inp], [], params=alone, progress=bar).records[0]
+            else:
+                est = make_estimator(SINGLE_ESTIMATOR, rd, config, dataset.landmarks)
+                rec = run_estimator(est, rd.name, inp.steps, inp.observations, progress=bar)
         sc = evaluate(rec, rd, dataset.landmarks, rate_hz=rate_hz, known_start=config.known_start)
         if dataset.landmarks is not None:
             t = landmark_alignment(rec.landmarks, dataset.landmarks)
@@ -286,7 +299,7 @@ def team_replay_job(
         results: dict[str, Any] = {TEAM_ESTIMATOR: per}
         single: dict[str, Any] = {}
         if baseline:
-            single, single_recs = _baselines(dataset, inputs, config, rate_hz, progress)
+            single, single_recs = _baselines(dataset, inputs, config, rate_hz, progress, params)
             results[SINGLE_ESTIMATOR] = single
             for name, rec in single_recs.items():
                 write_tum(rec.online, run.file(f"{SINGLE_ESTIMATOR}/{name}.tum"))
@@ -300,6 +313,11 @@ def team_replay_job(
                 "online_ate_aligned_mean_m": mean([r["single_online_aligned_m"] for r in rows]),
                 "landmark_rmse_best_single_m": min(
                     (v for v in single_lm if v is not None), default=None
+                ),
+                "single_robot": (
+                    "each robot alone as a team of one, with the team's sensor model"
+                    if params.range_model.enabled or params.calibrate_sensors
+                    else f"each robot alone through {SINGLE_ESTIMATOR}"
                 ),
             }
             if baseline
