@@ -13,6 +13,7 @@ against the current estimate (:func:`sighting_residual`, :func:`sighting_gate_d2
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 
 import gtsam
 import numpy as np
@@ -61,6 +62,34 @@ def range_bearing_bias_error(
     return e, h_pose, h_point, np.eye(2)
 
 
+#: ``(pose_xyt, point_xy, calibration) -> (error, d/dpose, d/dpoint, d/dcalibration)``
+CalibratedError = Callable[
+    [FloatArray, FloatArray, FloatArray], tuple[FloatArray, FloatArray, FloatArray, FloatArray]
+]
+
+
+def _calibrated_factor(
+    keys: list[int], noise: gtsam.noiseModel.Base, error_of: CalibratedError
+) -> gtsam.CustomFactor:
+    """A ``CustomFactor`` on (Pose2, Point2, calibration Vector) from an error with Jacobians."""
+
+    def error(
+        this: gtsam.CustomFactor, values: gtsam.Values, jac: list[FloatArray] | None
+    ) -> FloatArray:
+        k = this.keys()
+        pose = values.atPose2(k[0])
+        e, hp, hl, hc = error_of(
+            np.array([pose.x(), pose.y(), pose.theta()]),
+            np.asarray(values.atPoint2(k[1]), np.float64),
+            np.asarray(values.atVector(k[2]), np.float64),
+        )
+        if jac is not None:
+            jac[0], jac[1], jac[2] = hp, hl, hc
+        return e
+
+    return gtsam.CustomFactor(noise, keys, error)
+
+
 def range_bearing_bias_factor(
     pose_key: int,
     point_key: int,
@@ -75,24 +104,11 @@ def range_bearing_bias_factor(
     linearise than a native factor, which only the final smoothing of a long run feels.
     """
     b, r = float(bearing_rad), float(range_m)
-
-    def error(
-        this: gtsam.CustomFactor, values: gtsam.Values, jac: list[FloatArray] | None
-    ) -> FloatArray:
-        k = this.keys()
-        pose = values.atPose2(k[0])
-        e, hp, hl, hb = range_bearing_bias_error(
-            np.array([pose.x(), pose.y(), pose.theta()]),
-            np.asarray(values.atPoint2(k[1]), np.float64),
-            np.asarray(values.atVector(k[2]), np.float64),
-            b,
-            r,
-        )
-        if jac is not None:
-            jac[0], jac[1], jac[2] = hp, hl, hb
-        return e
-
-    return gtsam.CustomFactor(noise, [pose_key, point_key, bias_key], error)
+    return _calibrated_factor(
+        [pose_key, point_key, bias_key],
+        noise,
+        lambda x, lm, c: range_bearing_bias_error(x, lm, c, b, r),
+    )
 
 
 def range_model_error(
@@ -162,25 +178,11 @@ def range_model_factor(
     linearise than a native factor): a five-robot MR.CLAM team takes about 1.5x longer.
     """
     b, r, ref = float(bearing_rad), float(range_m), float(ref_bearing_rad)
-
-    def error(
-        this: gtsam.CustomFactor, values: gtsam.Values, jac: list[FloatArray] | None
-    ) -> FloatArray:
-        k = this.keys()
-        pose = values.atPose2(k[0])
-        e, hp, hl, hc = range_model_error(
-            np.array([pose.x(), pose.y(), pose.theta()]),
-            np.asarray(values.atPoint2(k[1]), np.float64),
-            np.asarray(values.atVector(k[2]), np.float64),
-            b,
-            r,
-            ref,
-        )
-        if jac is not None:
-            jac[0], jac[1], jac[2] = hp, hl, hc
-        return e
-
-    return gtsam.CustomFactor(noise, [pose_key, point_key, calib_key], error)
+    return _calibrated_factor(
+        [pose_key, point_key, calib_key],
+        noise,
+        lambda x, lm, c: range_model_error(x, lm, c, b, r, ref),
+    )
 
 
 def interp_pose(t_kf: IntArray, poses: FloatArray, t_ns: int) -> FloatArray:
