@@ -92,6 +92,7 @@ from vslam_fg.estimation.team_geometry import (
     range_bearing_bias_factor,
     range_model_error,
     range_model_factor,
+    sensor_calibration,
     sighting_end_point,
     sighting_gate_d2,
     sighting_residual,
@@ -218,42 +219,10 @@ class TeamEstimator:
     def _new_builder(self, robot: int, start_xyt: FloatArray, *, known: bool) -> GraphBuilder:
         m = self.members[robot]
         keys = KeyScheme(robot=robot, shared_landmarks=True)
-        factory = None
-        rm = self.params.range_model
-        if rm.enabled:
-            ck = keys.calibration()
-            self._core.add(
-                gtsam.PriorFactorVector(
-                    ck, np.zeros(3), gtsam.noiseModel.Diagonal.Sigmas(rm.prior_sigmas())
-                )
-            )
-            self._core_values.insert(ck, np.zeros(3))
-            ref = float(rm.ref_bearing_rad)
-
-            def factory(
-                xk: int, lk: int, b: float, r: float, noise: gtsam.noiseModel.Base
-            ) -> gtsam.NonlinearFactor:
-                return range_model_factor(xk, lk, ck, b, r, ref, noise)
-
-        elif self.params.calibrate_sensors:
-            ck = keys.calibration()
-            p = self.params
-            self._core.add(
-                gtsam.PriorFactorVector(
-                    ck,
-                    np.zeros(2),
-                    gtsam.noiseModel.Diagonal.Sigmas(
-                        np.array([p.calibration_prior_std_rad, p.calibration_prior_std_m])
-                    ),
-                )
-            )
-            self._core_values.insert(ck, np.zeros(2))
-
-            def factory(
-                xk: int, lk: int, b: float, r: float, noise: gtsam.noiseModel.Base
-            ) -> gtsam.NonlinearFactor:
-                return range_bearing_bias_factor(xk, lk, ck, b, r, noise)
-
+        cal = sensor_calibration(self.params, keys.calibration())
+        if cal is not None:
+            self._core.add(cal.prior)
+            self._core_values.insert(cal.key, cal.initial)
         return GraphBuilder(
             camera=m.camera,
             mount=m.mount,
@@ -261,7 +230,7 @@ class TeamEstimator:
             keys=keys,
             start_xyt=start_xyt,
             landmark_book=self.book,
-            range_bearing_factor=factory,
+            range_bearing_factor=None if cal is None else cal.factory,
         )
 
     def calibrations(self) -> dict[int, FloatArray]:

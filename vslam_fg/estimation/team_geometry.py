@@ -14,14 +14,13 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
+from dataclasses import dataclass
 
 import gtsam
 import numpy as np
 
-from vslam_fg.estimation.team_types import (
-    FloatArray,
-    IntArray,
-)
+from vslam_fg.estimation.graph_types import RangeBearingFactory
+from vslam_fg.estimation.team_types import FloatArray, IntArray, TeamParams
 from vslam_fg.geometry.se2 import wrap_angle
 
 
@@ -183,6 +182,52 @@ def range_model_factor(
         noise,
         lambda x, lm, c: range_model_error(x, lm, c, b, r, ref),
     )
+
+
+@dataclass(frozen=True)
+class SensorCalibration:
+    """A robot's sensor-calibration variable in a team graph: its prior and its factors.
+
+    Attributes:
+        key: the calibration variable's key.
+        prior: its prior factor.
+        initial: its initial value.
+        factory: builds the robot's range-bearing factors through it.
+    """
+
+    key: int
+    prior: gtsam.NonlinearFactor
+    initial: FloatArray
+    factory: RangeBearingFactory
+
+
+def sensor_calibration(params: TeamParams, key: int) -> SensorCalibration | None:
+    """Return the calibration variable ``params`` asks for at ``key``, or None.
+
+    ``params.range_model.enabled``: (3,) bearing offset, range scale, quadratic coefficient
+    (:func:`range_model_factor`); ``params.calibrate_sensors``: (2,) bearing and range offsets
+    (:func:`range_bearing_bias_factor`); neither: None (plain range-bearing factors).
+    """
+    rm = params.range_model
+    if rm.enabled:
+        ref = float(rm.ref_bearing_rad)
+        return SensorCalibration(
+            key=key,
+            prior=gtsam.PriorFactorVector(
+                key, np.zeros(3), gtsam.noiseModel.Diagonal.Sigmas(rm.prior_sigmas())
+            ),
+            initial=np.zeros(3),
+            factory=lambda xk, lk, b, r, noise: range_model_factor(xk, lk, key, b, r, ref, noise),
+        )
+    if params.calibrate_sensors:
+        sig = np.array([params.calibration_prior_std_rad, params.calibration_prior_std_m])
+        return SensorCalibration(
+            key=key,
+            prior=gtsam.PriorFactorVector(key, np.zeros(2), gtsam.noiseModel.Diagonal.Sigmas(sig)),
+            initial=np.zeros(2),
+            factory=lambda xk, lk, b, r, noise: range_bearing_bias_factor(xk, lk, key, b, r, noise),
+        )
+    return None
 
 
 def interp_pose(t_kf: IntArray, poses: FloatArray, t_ns: int) -> FloatArray:
