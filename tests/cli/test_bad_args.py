@@ -219,6 +219,12 @@ CASES: list[tuple[str, list[str], Setup, str]] = [
     ("navigate no map", ["navigate", "--goal", "1,2,0"], _nothing, "--explore"),
     ("navigate bad goal", ["navigate", "--map", "m.vsfgmap", "--goal", "1,2"], _nothing, "goal"),
     (
+        "navigate goal not in the map",
+        ["navigate", "--map", "m.vsfgmap", "--goal", "999", "--out", "nav_new"],
+        _nothing,
+        "not in the map",
+    ),
+    (
         "navigate nan goal",
         ["navigate", "--map", "m.vsfgmap", "--goal", "1,nan,0"],
         _nothing,

@@ -97,6 +97,10 @@ def navigate_job(
     if not explore and map_path is None:
         raise ConfigError("navigate needs a map: give map_path or explore=True")
     loaded = load_maps(map_path) if not explore and map_path is not None else None
+    if loaded is not None:
+        # a goal the map does not have is refused before the run folder is made
+        for g in goals_xyt:
+            as_goal(loaded, {}, g)
     with run:
         truth: dict[int, FloatArray] = {}
         report: dict[str, Any] = {}
