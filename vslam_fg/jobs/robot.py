@@ -18,9 +18,10 @@ images the scenario's world from the emulator's true pose
 emulator) renders it as pixels
 (:class:`vslam_fg.pipeline.robot_source.EmulatorRenderedCamera`), which the tracker and
 re-identification against the map's ORB appearances turn into observations
-(``NavParams.camera = "rendered"``). An OpenCV source (a device index, a video file, a URL)
-can be probed; driving with a real camera is refused: the images path is the same, but it
-has never run on a real camera and robot here.
+(``NavParams.camera = "rendered"``); its frames are not written to the recording, which then
+holds the odometry only (a replay of it is dead reckoning). An OpenCV source (a device index,
+a video file, a URL) can be probed; driving with a real camera is refused: the images path is
+the same, but it has never run on a real camera and robot here.
 
 Faults. The loop runs inside ``with driver:``: a :class:`~vslam_fg.errors.DeviceError`, any
 other exception or Ctrl-C leaves the block, which sends zero speeds (best effort: a robot
