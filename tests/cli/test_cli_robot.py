@@ -37,9 +37,11 @@ POS_TOL_M = 0.04
 HEAD_TOL_DEG = 2.0
 #: one control period of the office robot (100 Hz odometry), ms
 CONTROL_PERIOD_MS = 10.0
-#: the driver's reply timeout and retries (KoalaLinkParams.timeout_s, .retries)
+#: the driver's reply timeout, retries and pause before each retry (KoalaLinkParams.timeout_s,
+#: .retries, .settle_s)
 REPLY_TIMEOUT_MS = 50.0
 RETRIES = 2
+SETTLE_MS = 2.0
 #: the replayed heading goes through a TUM quaternion (rounding ~1e-16)
 HEADING_ROUND_TRIP_RAD = 1e-12
 #: a fault after this many requests (2 per tick: about 1 s into the drive)
@@ -180,7 +182,8 @@ def test_fault_stops_the_robot_and_keeps_the_drive(
         limit = {
             "garble": CONTROL_PERIOD_MS,
             "stall": REPLY_TIMEOUT_MS + CONTROL_PERIOD_MS,
-            "drop": (RETRIES + 1) * REPLY_TIMEOUT_MS + CONTROL_PERIOD_MS,
+            # the driver gives up after every attempt's timeout and the pause before each retry
+            "drop": (RETRIES + 1) * REPLY_TIMEOUT_MS + RETRIES * SETTLE_MS + CONTROL_PERIOD_MS,
         }[kind]
         assert hit is not None and 0 <= hit <= limit
         assert doc["link"]["retries"] >= 2
@@ -282,20 +285,22 @@ def test_sigint_stops_the_robot_and_keeps_the_drive(
 
 
 @pytest.fixture(scope="module")
-def office_orb_map(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, MapSet]:
-    maps, _ = oracle_maps(load_scenario("office"), seed=0, max_seconds=30.0, appearance="orb")
-    path = save_maps(tmp_path_factory.mktemp("robot_orb") / "office_orb.vsfgmap", maps)
+def arena_orb_map(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, MapSet]:
+    """The arena's oracle map (first 40 s) with ORB appearances from its keyframes' views."""
+    maps, _ = oracle_maps(load_scenario("arena"), seed=0, max_seconds=40.0, appearance="orb")
+    path = save_maps(tmp_path_factory.mktemp("robot_orb") / "arena_orb.vsfgmap", maps)
     return path, maps
 
 
 def test_goto_from_rendered_pixels_on_the_emulator(
-    office_orb_map: tuple[Path, MapSet], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+    arena_orb_map: tuple[Path, MapSet], tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     """``--camera render``: rendered views, the tracker and re-identification in the loop."""
-    path, maps = office_orb_map
+    path, maps = arena_orb_map
     out = tmp_path / "run"
-    argv = ["robot", "--port", "emulate", "--camera", "render", "--map", str(path)]
-    rc, _, err = _run([*argv, "--out", str(out), "goto", _pose_text(maps, 4)], capsys)
+    argv = ["robot", "--port", "emulate", "--camera", "render", "--scenario", "arena"]
+    argv += ["--map", str(path), "--max-seconds", "60", "--out", str(out)]
+    rc, _, err = _run([*argv, "goto", _pose_text(maps, 4)], capsys)
     assert rc == 0, err
     doc = json.loads((out / "robot.json").read_text())
     g = doc["goals"][0]
