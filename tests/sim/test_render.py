@@ -249,6 +249,21 @@ def test_parallel_rendering_writes_the_same_images(tmp_path: Path) -> None:
         assert a == (tmp_path / "two" / "robot0" / rel).read_bytes(), rel
 
 
+def test_images_rendered_during_the_drive_are_those_rendered_after(tmp_path: Path) -> None:
+    """StreamingRenderer (mid-drive chunks and the last one) writes the same PNG bytes."""
+    sc = dataclasses.replace(load_scenario("office"), max_duration_s=6.0)
+    ds = simulate(sc, images_every=3, render_to=tmp_path / "during")
+    im = ds.robots["robot0"].images
+    assert im is not None and len(im.relpath) > 24  # one chunk sent mid-drive (tick 500)
+    after = render_dataset_images(ds, sc, tmp_path / "after", workers=1)
+    assert after == {"robot0": len(im.relpath)}
+    files = sorted((tmp_path / "during" / "robot0" / "images").iterdir())
+    assert [f"images/{f.name}" for f in files] == list(im.relpath)
+    for rel in im.relpath:
+        a = (tmp_path / "during" / "robot0" / rel).read_bytes()
+        assert a == (tmp_path / "after" / "robot0" / rel).read_bytes(), rel
+
+
 def test_geodesic_interpolation_recovers_camera_poses() -> None:
     sc = dataclasses.replace(load_scenario("office"), max_duration_s=8.0)
     streams = np.random.default_rng(3).spawn(2)

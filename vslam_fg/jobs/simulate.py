@@ -21,7 +21,7 @@ def simulate_and_write(
     driver: Literal["explore", "waypoint"] | None = None,
     force: bool = False,
 ) -> tuple[Dataset, Path]:
-    """Simulate, render the listed images (if any) and write the dataset folder.
+    """Simulate, render the listed images (if any, during the drive) and write the dataset folder.
 
     Args:
         scenario: the scenario.
@@ -40,15 +40,17 @@ def simulate_and_write(
     from vslam_fg.sim.simulator import simulate as run_sim
 
     check_dataset_output(out, overwrite=force)
-    with bars(f"simulate {scenario.name}") as bar:
-        dataset = run_sim(
-            scenario, seed=seed, progress=bar, images_every=images_every, driver=driver
-        )
-    if not any(r.images is not None for r in dataset.robots.values()):
-        return dataset, write_dataset(dataset, out, overwrite=force)
-    from vslam_fg.sim.render import render_dataset_images
-
     with tempfile.TemporaryDirectory(prefix="vslam-fg-images-") as tmp:
-        with bars("render images") as bar:
-            render_dataset_images(dataset, scenario, tmp, progress=bar)
+        # the listed images are rendered in worker processes while the robots drive
+        with bars(f"simulate {scenario.name}") as bar:
+            dataset = run_sim(
+                scenario,
+                seed=seed,
+                progress=bar,
+                images_every=images_every,
+                driver=driver,
+                render_to=tmp,
+            )
+        if not any(r.images is not None for r in dataset.robots.values()):
+            return dataset, write_dataset(dataset, out, overwrite=force)
         return dataset, write_dataset(dataset, out, overwrite=force, image_root=tmp)

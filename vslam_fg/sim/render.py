@@ -90,6 +90,7 @@ from __future__ import annotations
 from vslam_fg.sim.render_core import RenderedFrame, render_frame, render_view, render_view_rgb
 from vslam_fg.sim.render_images import (
     CameraFrames,
+    StreamingRenderer,
     camera_frames,
     dead_reckoning,
     default_workers,
@@ -121,6 +122,7 @@ __all__ = [
     "LandmarkTextures",
     "RenderStyle",
     "RenderedFrame",
+    "StreamingRenderer",
     "camera_frames",
     "dead_reckoning",
     "default_workers",

@@ -13,6 +13,7 @@ import logging
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -26,6 +27,7 @@ from vslam_fg.records import Dataset, RobotData, Trajectory
 from vslam_fg.sim.render_core import render_view
 from vslam_fg.sim.render_style import RenderStyle
 from vslam_fg.sim.scenario import Scenario
+from vslam_fg.sim.simulator import DriveWatch, image_relpath
 from vslam_fg.sim.world import World
 
 FloatArray = NDArray[np.float64]
@@ -244,6 +246,128 @@ def default_workers() -> int:
         return max(1, len(os.sched_getaffinity(0)))
     except (AttributeError, OSError):  # pragma: no cover - not Linux
         return max(1, os.cpu_count() or 1)
+
+
+class StreamingRenderer:
+    """Render a simulated drive's listed images in worker processes while it is simulated.
+
+    :func:`vslam_fg.sim.simulator.drive` calls the watch of each robot (:meth:`watch`) every
+    few hundred ticks with the groundtruth so far and the camera frames taken. Every
+    ``every``-th frame (the frames the dataset's image index lists) is sent to a forkserver
+    pool, in chunks, once the groundtruth reaches past ``t + half_window_ns`` (so that its
+    pose and motion blur are those :func:`render_dataset_images` computes from the whole
+    drive: the images are the same, byte for byte). The pool is started at the first chunk,
+    so a drive without images costs nothing. :meth:`close` waits for the last image and
+    re-raises a worker's error; :meth:`cancel` drops what is not started.
+
+    Args:
+        scenario: the scenario being simulated (world, feature model).
+        out_root: folder receiving ``<robot>/images/*.png`` (the dataset's ``image_root``).
+        style: look of the images.
+        workers: render processes (None: one per CPU this process may use).
+        chunk: images per task.
+        half_window_ns: the motion-blur window of :func:`velocities_at_times`, ns.
+    """
+
+    def __init__(
+        self,
+        scenario: Scenario,
+        out_root: str | Path,
+        *,
+        style: RenderStyle | None = None,
+        workers: int | None = None,
+        chunk: int = 24,
+        half_window_ns: int = 5_000_000,
+    ) -> None:
+        self._scenario = scenario
+        self._root = Path(out_root)
+        self._style = style
+        self._workers = default_workers() if workers is None else max(1, int(workers))
+        self._chunk = max(1, int(chunk))
+        self._half_ns = int(half_window_ns)
+        self._pool: Any = None
+        self._futures: list[Any] = []
+        self.written: dict[str, int] = {}
+
+    def watch(self, name: str, camera: PinholeCamera, mount: CameraMount, every: int) -> DriveWatch:
+        """Return the watch of one robot's drive, listing every ``every``-th frame (0: none)."""
+        state = {"seen": 0}
+        pending: list[tuple[int, int]] = []  # (frame index, time)
+        self.written.setdefault(name, 0)
+
+        def on_drive(
+            t_ns: IntArray, pose_xyt: FloatArray, frame_t_ns: list[int], final: bool
+        ) -> None:
+            if every <= 0:
+                return
+            for j in range(state["seen"], len(frame_t_ns)):
+                if j % every == 0:
+                    pending.append((j, int(frame_t_ns[j])))
+            state["seen"] = len(frame_t_ns)
+            if final:
+                n_ready = len(pending)
+            else:
+                last = int(t_ns[-1])
+                n_ready = sum(1 for _, t in pending if t + self._half_ns < last)
+                n_ready -= n_ready % self._chunk
+            if n_ready == 0:
+                return
+            ready, pending[:] = pending[:n_ready], pending[n_ready:]
+            traj = Trajectory(t_ns=t_ns, pose_xyt=pose_xyt)
+            times = np.array([t for _, t in ready], dtype=np.int64)
+            poses = poses_at_times(traj, times)
+            vel = velocities_at_times(traj, times, half_window_ns=self._half_ns)
+            paths = [self._root / name / image_relpath(j) for j, _ in ready]
+            for a in range(0, len(paths), self._chunk):
+                b = a + self._chunk
+                self._submit(camera, mount, poses[a:b], vel[a:b], paths[a:b])
+            self.written[name] += len(paths)
+
+        return on_drive
+
+    def _submit(
+        self,
+        camera: PinholeCamera,
+        mount: CameraMount,
+        poses: FloatArray,
+        vel: FloatArray,
+        paths: list[Path],
+    ) -> None:
+        inc = self._scenario.features.max_incidence_deg
+        world = self._scenario.world
+        if self._workers <= 1:
+            _render_and_write(world, camera, mount, self._style, inc, poses, vel, paths)
+            return
+        if self._pool is None:
+            import multiprocessing
+            from concurrent.futures import ProcessPoolExecutor
+
+            self._pool = ProcessPoolExecutor(
+                max_workers=self._workers,
+                mp_context=multiprocessing.get_context("forkserver"),
+                initializer=_set_worker_scene,
+                initargs=(world, self._style, inc),
+            )
+        self._futures.append(self._pool.submit(_worker_chunk, camera, mount, poses, vel, paths))
+
+    def close(self) -> dict[str, int]:
+        """Wait for every image (re-raising a worker's error); return the count per robot."""
+        try:
+            for fut in self._futures:
+                fut.result()
+        finally:
+            self.cancel()
+        for name, n in self.written.items():
+            if n:
+                log.info("%s: wrote %d rendered images under %s", name, n, self._root / name)
+        return dict(self.written)
+
+    def cancel(self) -> None:
+        """Stop the pool, dropping the chunks that have not started."""
+        if self._pool is not None:
+            self._pool.shutdown(wait=True, cancel_futures=True)
+            self._pool = None
+        self._futures = []
 
 
 def render_dataset_images(

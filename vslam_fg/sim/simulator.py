@@ -20,6 +20,7 @@ import math
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 from numpy.typing import NDArray
@@ -43,9 +44,16 @@ from vslam_fg.sim.robot import SimRobot, camera_due
 from vslam_fg.sim.scenario import RobotConfig, Scenario, load_scenario, with_driver
 from vslam_fg.sim.sensors import SimCamera, SimFrame
 
+if TYPE_CHECKING:
+    from vslam_fg.sim.render_images import StreamingRenderer
+
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
 Progress = Callable[[float], None]
+DriveWatch = Callable[[IntArray, FloatArray, list[int], bool], None]
+"""Called during :func:`drive` with ``(t_ns, pose_xyt, frame_t_ns, final)``: the
+groundtruth so far (views, valid during the call), the times of the camera frames taken so
+far, and whether the drive has ended."""
 
 log = logging.getLogger(__name__)
 
@@ -100,6 +108,8 @@ def drive(
     camera: SimCamera | None = None,
     progress: Callable[[], float] | None = None,
     report: Progress | None = None,
+    watch: DriveWatch | None = None,
+    watch_every: int = 500,
 ) -> Motion:
     """Drive one robot in closed loop on its true pose until the driver is done.
 
@@ -112,6 +122,9 @@ def drive(
             (None: no images).
         progress: returns the driver's completion in [0, 1] (for ``report``).
         report: called with that completion from time to time.
+        watch: called every ``watch_every`` ticks with the groundtruth so far and the frame
+            times, and once at the end (e.g. :class:`vslam_fg.sim.render.StreamingRenderer`).
+        watch_every: ticks between the watch's calls.
 
     Returns:
         The motion record.
@@ -143,8 +156,19 @@ def drive(
         cmd[k - 1] = (v, w)
         if report is not None and progress is not None and k % 500 == 0:
             report(progress())
+        if watch is not None and k % watch_every == 0:
+            watch(
+                np.arange(k + 1, dtype=np.int64) * dt_ns,
+                poses[: k + 1],
+                [f.t_ns for f in frames],
+                False,
+            )
     if camera is not None and camera_due(sim.t_ns, dt_ns, rate):
         frames.append(camera.observe(sim.t_ns, sim.pose_xyt))
+    if watch is not None:
+        watch(
+            np.arange(k + 1, dtype=np.int64) * dt_ns, poses[: k + 1], [f.t_ns for f in frames], True
+        )
     completed = driver.done
     if not completed:
         log.warning(
@@ -203,6 +227,7 @@ def simulate_robot(
     *,
     report: Progress | None = None,
     images_every: int | None = None,
+    renderer: StreamingRenderer | None = None,
 ) -> tuple[RobotData, Motion]:
     """Simulate one robot of a scenario.
 
@@ -214,7 +239,9 @@ def simulate_robot(
         report: optional progress callable.
         images_every: list every k-th camera frame in ``images`` (0: none; None: the
             robot's ``images_every``). Only the index is made; the PNGs are written by
-            :func:`vslam_fg.sim.render.render_dataset_images`.
+            :func:`vslam_fg.sim.render.render_dataset_images`, or during the drive by
+            ``renderer``.
+        renderer: renders the listed images while the robot drives.
 
     Returns:
         (robot data for the dataset, the motion record).
@@ -232,6 +259,9 @@ def simulate_robot(
         camera=camera,
         progress=lambda: driver.progress,
         report=report,
+        watch=None
+        if renderer is None
+        else renderer.watch(robot.name, robot.camera, robot.mount, every),
     )
     t_img = np.array([f.t_ns for f in motion.frames], dtype=np.int64)
     images = None
@@ -277,6 +307,7 @@ def simulate(
     progress: Progress | None = None,
     images_every: int | None = None,
     driver: str | None = None,
+    render_to: str | Path | None = None,
 ) -> Dataset:
     """Simulate a scenario into a Dataset.
 
@@ -293,6 +324,10 @@ def simulate(
         images_every: overrides every robot's ``images_every`` (0: no images).
         driver: overrides every robot's ``driver_kind``: ``waypoint`` or ``explore``
             (image-based back-and-forth exploration, :mod:`vslam_fg.control.explore`).
+        render_to: render the listed images into this folder (``<robot>/images/``) while
+            the robots drive, in worker processes
+            (:class:`vslam_fg.sim.render.StreamingRenderer`); the same images as
+            :func:`vslam_fg.sim.render.render_dataset_images` afterwards.
 
     Returns:
         The dataset: per robot, quantised wheel angles at the odometry rate, features at the
@@ -306,12 +341,29 @@ def simulate(
     streams = np.random.default_rng(used_seed).spawn(2 * len(sc.robots))
     robots: dict[str, RobotData] = {}
     n = len(sc.robots)
-    for i, robot in enumerate(sc.robots):
-        rep = None if progress is None else (lambda f, i=i: progress((i + f) / n))
-        data, _ = simulate_robot(
-            sc, robot, streams[2 * i], streams[2 * i + 1], report=rep, images_every=images_every
-        )
-        robots[robot.name] = data
+    renderer = None
+    if render_to is not None:
+        from vslam_fg.sim.render_images import StreamingRenderer
+
+        renderer = StreamingRenderer(sc, render_to)
+    try:
+        for i, robot in enumerate(sc.robots):
+            rep = None if progress is None else (lambda f, i=i: progress((i + f) / n))
+            data, _ = simulate_robot(
+                sc,
+                robot,
+                streams[2 * i],
+                streams[2 * i + 1],
+                report=rep,
+                images_every=images_every,
+                renderer=renderer,
+            )
+            robots[robot.name] = data
+        if renderer is not None:
+            renderer.close()
+    finally:
+        if renderer is not None:
+            renderer.cancel()
     if progress is not None:
         progress(1.0)
     meta = {
