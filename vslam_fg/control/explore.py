@@ -382,6 +382,7 @@ class ExploreDriver(RouteProgress):
         self._start_ids: IntArray | None = None
         self._ids = np.zeros(0, dtype=np.int64)
         self._uv = np.zeros((0, 2))
+        self._centroid_rad: float | None = None  # of the last image's features
 
     def _set_phase(self, t_ns: int, phase: Phase, reason: str) -> None:
         self.phase = phase
@@ -392,6 +393,7 @@ class ExploreDriver(RouteProgress):
             return False
         self._ids = np.asarray(image.track_id, dtype=np.int64).reshape(-1)
         self._uv = np.asarray(image.uv_px, dtype=np.float64).reshape(-1, 2)
+        self._centroid_rad = centroid_bearing_rad(self.camera, self._uv)
         self.n_images += 1
         return True
 
@@ -487,7 +489,7 @@ class ExploreDriver(RouteProgress):
                 route_dir,
                 self._sign,
                 float(pose[2]),
-                centroid_bearing_rad(self.camera, self._uv),
+                self._centroid_rad,
                 ex,
             )
             v, w = forward_command(

@@ -25,9 +25,11 @@ camera saw, without its pixel noise. Groundtruth appears only in scores and figu
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator, Sequence
+from concurrent.futures import Executor
 from pathlib import Path
 from typing import Any, Literal
 
@@ -39,7 +41,7 @@ from vslam_fg.files import to_jsonable, write_json
 from vslam_fg.jobs.common import ProgressFactory, RunFolder, git_hash, no_progress
 from vslam_fg.maps.mapset import MapSet
 from vslam_fg.pipeline.demo import DemoParams, GoalRun, choose_demo_goals, drive_goals_recorded
-from vslam_fg.pipeline.goals import summarise
+from vslam_fg.pipeline.goals import GoalSpec, summarise
 from vslam_fg.pipeline.mapping import keyframe_truth
 from vslam_fg.plots.animate import DriveFrames
 from vslam_fg.plots.servo import CameraShot, GoalViews
@@ -128,9 +130,29 @@ def goal_views(
     )
 
 
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class DrivePath:
+    """What the drive animation needs of one goal's drive (a light, picklable GoalRun).
+
+    Attributes:
+        goal: the goal.
+        t_ns: (T,) times of the true path, ns.
+        true_xyt: (T, 3) true ``world_T_robot`` over the drive.
+    """
+
+    goal: GoalSpec
+    t_ns: IntArray
+    true_xyt: FloatArray
+
+    @staticmethod
+    def of(run: GoalRun) -> DrivePath:
+        """The path of a driven goal."""
+        return DrivePath(goal=run.goal, t_ns=run.t_ns, true_xyt=run.true_xyt)
+
+
 def drive_frames(
     scenario: Scenario,
-    runs: list[GoalRun],
+    runs: Sequence[GoalRun | DrivePath],
     *,
     n_frames: int,
     image_stride: int = 2,
@@ -177,6 +199,30 @@ def drive_frames(
     )
 
 
+def animate_drive(
+    scenario: Scenario, paths: list[DrivePath], params: DemoParams, path: Path
+) -> tuple[Path, int]:
+    """Render the drive's frames and save the GIF (the demo runs it in its figure worker).
+
+    Returns:
+        The GIF's path and its number of frames.
+    """
+    from vslam_fg.plots.animate import save_drive_gif
+
+    frames = drive_frames(
+        scenario, paths, n_frames=params.gif_frames, image_stride=params.gif_image_stride
+    )
+    gif = save_drive_gif(path, scenario.world, frames, fps=params.gif_fps, dpi=params.gif_dpi)
+    return gif, int(frames.t_s.shape[0])
+
+
+def _warm_figure_worker() -> None:
+    """Import the plotting and rendering modules in the figure worker (while the demo runs)."""
+    import vslam_fg.plots.animate
+    import vslam_fg.plots.figures
+    import vslam_fg.sim.render  # noqa: F401
+
+
 def demo_job(
     *,
     scenario: str | Path | Scenario = "office",
@@ -219,8 +265,26 @@ def demo_job(
     c0 = time.process_time()
     out = Path(out)
     sc = scenario if isinstance(scenario, Scenario) else load_scenario(scenario)
-    with RunFolder(out, command=command, force=force) as run:
-        return _demo(run, sc, seed, images_every, bars, dp, driver, t0, c0)
+    with RunFolder(out, command=command, force=force) as run, _figure_worker() as figures:
+        return _demo(run, sc, seed, images_every, bars, dp, driver, t0, c0, figures)
+
+
+@contextlib.contextmanager
+def _figure_worker() -> Iterator[Executor]:
+    """One worker process for the figures that need nothing more of the run (forkserver).
+
+    The overview is drawn there during the map stage and the GIF during Figs. 7-9, on the
+    second core; the worker imports matplotlib and the renderer while the simulation runs.
+    """
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
+    pool = ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("forkserver"))
+    try:
+        pool.submit(_warm_figure_worker)
+        yield pool
+    finally:
+        pool.shutdown(wait=True, cancel_futures=True)
 
 
 def _demo(
@@ -233,12 +297,12 @@ def _demo(
     driver: Literal["explore", "waypoint"] | None,
     t0: float,
     c0: float,
+    worker: Executor,
 ) -> dict[str, Any]:
     from vslam_fg.jobs.replay import replay_job
     from vslam_fg.jobs.simulate import simulate_and_write
     from vslam_fg.maps import load_maps
     from vslam_fg.pipeline.setup import load_replay_config
-    from vslam_fg.plots.animate import save_drive_gif
     from vslam_fg.plots.figures import save_overview
     from vslam_fg.plots.servo import save_servo_figures, save_trajectory_figure
     from vslam_fg.sim.simulator import summarise as summarise_robot
@@ -250,7 +314,7 @@ def _demo(
         sc, seed, images_every, run.file("dataset"), bars=bars, driver=driver
     )
     run.add_dir("dataset")
-    overview = run.add(save_overview(out / "overview.png", sc.world, dataset))
+    overview_job = worker.submit(save_overview, out / "overview.png", sc.world, dataset)
     walls["simulate_s"] = time.perf_counter() - t0
     cpus["simulate_s"] = time.process_time() - c0
 
@@ -295,6 +359,9 @@ def _demo(
     nav_dir = out / "navigation"
     nav_dir.mkdir(parents=True, exist_ok=True)
     run.add_dir("navigation")
+    gif_job = worker.submit(
+        animate_drive, sc, [DrivePath.of(r) for r in runs], dp, nav_dir / "drive.gif"
+    )
     records = [r.record for r in runs]
     views = [goal_views(sc, maps, truth, r) for r in runs]
     figures = save_servo_figures(nav_dir, [v for v in views if v is not None], robot.camera)
@@ -311,21 +378,9 @@ def _demo(
         )
     )
     with bars("animate") as bar:
-        frames = drive_frames(
-            sc,
-            runs,
-            n_frames=dp.gif_frames,
-            image_stride=dp.gif_image_stride,
-            progress=lambda f: bar(0.5 * f),
-        )
-        gif = save_drive_gif(
-            nav_dir / "drive.gif",
-            sc.world,
-            frames,
-            fps=dp.gif_fps,
-            dpi=dp.gif_dpi,
-            progress=lambda f: bar(0.5 + 0.5 * f),
-        )
+        gif, n_gif_frames = gif_job.result()
+        bar(1.0)
+    overview = run.add(overview_job.result())
     walls["figures_s"] = time.perf_counter() - t3
     cpus["figures_s"] = time.process_time() - c3
 
@@ -374,7 +429,7 @@ def _demo(
             "json": str(nav_dir / "navigation.json"),
             "figures": [str(p) for p in figures],
             "gif": str(gif),
-            "gif_frames": int(frames.t_s.shape[0]),
+            "gif_frames": n_gif_frames,
             "goals": [
                 {
                     k: r.get(k)
