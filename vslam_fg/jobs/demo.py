@@ -327,6 +327,7 @@ def _demo(
         load_replay_config("default"),
         progress=bars,
         map_out=run.file(map_path.name),
+        pool=worker,  # dead reckoning beside iSAM2
     )
     run.adopt("replay")
     walls["map_s"] = time.perf_counter() - t1

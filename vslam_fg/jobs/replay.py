@@ -29,6 +29,7 @@ import dataclasses
 import logging
 import platform
 from collections.abc import Iterator
+from concurrent.futures import Executor, Future
 from contextlib import nullcontext
 from pathlib import Path
 from typing import Any
@@ -42,6 +43,7 @@ from vslam_fg.files import atomic_write_bytes, write_json
 from vslam_fg.io.formats import Format, read_any
 from vslam_fg.jobs.common import ProgressFactory, RunFolder, git_hash, peak_rss_mb
 from vslam_fg.maps import FeatureMap
+from vslam_fg.models.odometry import OdometrySteps
 from vslam_fg.pipeline.evaluate import evaluate, is_known_map
 from vslam_fg.pipeline.events import Sighting
 from vslam_fg.pipeline.frontend import (
@@ -74,6 +76,39 @@ def image_root(folder: Path, dataset: Dataset, robot: RobotData) -> Path:
     return Path(root) if root else Path(folder) / robot.name
 
 
+#: the back ends whose run may make the maps (``map_out``): always run in this process
+SMOOTHERS = ("isam2", "batch")
+
+
+def _kept_here(estimators: list[str]) -> set[str]:
+    """The estimators run in this process when the others go to a pool: the first one, and
+    the first smoother (the maker of the maps, whose graph ``map_out`` reads)."""
+    if not estimators:
+        return set()
+    return {estimators[0], next((e for e in estimators if e in SMOOTHERS), estimators[0])}
+
+
+def replay_in_worker(
+    est_name: str,
+    rd: RobotData,
+    steps: OdometrySteps,
+    obs: list[Sighting],
+    config: ReplayConfig,
+    landmarks: Landmarks | None,
+    key_robot: int | None,
+    known_id: np.ndarray | None,
+) -> tuple[RunRecord, int | None]:
+    """One estimator's run on recorded features, in a worker process (``replay_job(pool=)``).
+
+    Returns:
+        The run's record and the estimator's rebuild count (None if it has none).
+    """
+    est = make_estimator(est_name, rd, config, landmarks, robot_index=key_robot)
+    front = KnownLandmarks(known_id) if known_id is not None else None
+    rec = run_estimator(est, rd.name, steps, obs, front_end=front)
+    return rec, getattr(est, "rebuilds", None)
+
+
 def _iter_runs(
     dataset: Dataset,
     folder: Path,
@@ -89,7 +124,8 @@ def _iter_runs(
     frontends: dict[str, dict[str, Any]] | None = None,
     appearances: dict[str, dict[int, np.ndarray]] | None = None,
     map_features: FeatureMap | None = None,
-) -> Iterator[tuple[str, RobotData, RunRecord, Estimator, int | None]]:
+    pool: Executor | None = None,
+) -> Iterator[tuple[str, RobotData, RunRecord, Estimator | None, int | None, int | None]]:
     for r_index, robot_name in enumerate(robots):
         rd = dataset.robots[robot_name]
         if max_seconds is not None:
@@ -110,8 +146,33 @@ def _iter_runs(
             obs = list(observations(rd))
         tracked: list[Sighting] | None = None
         reid_stats: dict[str, Any] = {}
+        key_robot = r_index if len(robots) > 1 else None
+        ahead: dict[str, Future[tuple[RunRecord, int | None]]] = {}
+        if pool is not None and kind == "features" and rerun is None:
+            # recorded features: the runs are independent; the others go to the pool now
+            here = _kept_here(estimators)
+            for est_name in estimators:
+                if est_name not in here:
+                    ahead[est_name] = pool.submit(
+                        replay_in_worker,
+                        est_name,
+                        rd,
+                        steps,
+                        obs,
+                        config,
+                        known if known is not None else dataset.landmarks,
+                        key_robot,
+                        None if known is None else known.id,
+                    )
         for est_name in estimators:
-            key_robot = r_index if len(robots) > 1 else None
+            if est_name in ahead:
+                ctx = progress(f"{est_name} {robot_name}") if progress else nullcontext(None)
+                with ctx as bar:
+                    rec, rebuilds = ahead[est_name].result()
+                    if bar is not None:
+                        bar(1.0)
+                yield robot_name, rd, rec, None, key_robot, rebuilds
+                continue
             landmarks = known if known is not None else dataset.landmarks
             on_map = kind == "images" and map_features is not None
             if kind == "images" and not on_map:
@@ -152,7 +213,7 @@ def _iter_runs(
                 rd_run = dataclasses.replace(
                     rd, features=feature_stream_of(map_front.produced), track_truth=None
                 )
-                yield robot_name, rd_run, rec, est, key_robot
+                yield robot_name, rd_run, rec, est, key_robot, getattr(est, "rebuilds", None)
                 continue
             if tracker is not None and tracked is None:
                 tracked = list(tracker.produced)
@@ -162,7 +223,7 @@ def _iter_runs(
                 )
                 if appearances is not None:
                     appearances[robot_name] = dict(tracker.descriptors)
-            yield robot_name, rd, rec, est, key_robot
+            yield robot_name, rd, rec, est, key_robot, getattr(est, "rebuilds", None)
         if frontends is not None:
             doc: dict[str, Any] = {"kind": kind}
             if tracker is not None:
@@ -226,6 +287,7 @@ def replay_job(
     command: str = "vslam-fg replay",
     frontend: str = "auto",
     seed: int = 0,
+    pool: Executor | None = None,
 ) -> dict[str, Any]:
     """Replay a dataset through each chosen back end and write trajectories, metrics and plots.
 
@@ -250,6 +312,9 @@ def replay_job(
         frontend: ``features`` (the recorded observations), ``images`` (the tracker on the
             image files) or ``auto`` (per robot: features when recorded, else images).
         seed: seed of the tracker's RANSAC (the images path).
+        pool: run the estimators on recorded features in its worker processes, beside the
+            first one and the maker of the maps (which run here); the records are the same,
+            only the wall-clock figures differ. None: one after the other, here.
 
     Returns:
         The content of ``metrics.json``.
@@ -303,9 +368,11 @@ def replay_job(
             frontends=frontends,
             appearances=appearances,
             map_features=map_features,
+            pool=pool,
         )
-        for robot_name, rd, rec, est, key_robot in runs:
+        for robot_name, rd, rec, est, key_robot, rebuilds in runs:
             if robot_name in map_paths and robot_name not in maps_written and rec.smoothed:
+                assert est is not None  # the maker of the maps runs in this process
                 maps_written[robot_name] = _save_maps(
                     map_paths[robot_name],
                     rd,
@@ -327,7 +394,6 @@ def replay_job(
                 known_start=config.known_start,
             )
             scores["peak_rss_mb"] = peak_rss_mb()
-            rebuilds = getattr(est, "rebuilds", None)
             if rebuilds is not None:
                 scores["rebuilds"] = rebuilds
             results[rec.estimator][robot_name] = scores
