@@ -104,3 +104,14 @@ def test_impossible_calibrations_are_rejected(kwargs: dict[str, float]) -> None:
     base.update(kwargs)
     with pytest.raises(ConfigError):
         cam.PinholeCamera(**base)  # type: ignore[arg-type]
+
+
+def test_project_in_front_is_project_and_its_jacobian_exactly() -> None:
+    intr = cam.PinholeCamera(
+        fx_px=686.0, fy_px=690.0, cx_px=320.0, cy_px=240.0, width_px=640, height_px=480
+    )
+    rng = np.random.default_rng(5)
+    pts = np.c_[rng.normal(0, 2, 50), rng.normal(0, 1, 50), rng.uniform(0.05, 20, 50)]
+    uv, J = cam.project_in_front(intr, pts)
+    np.testing.assert_array_equal(uv, cam.project(intr, pts))
+    np.testing.assert_array_equal(J, cam.project_jacobian(intr, pts))

@@ -29,7 +29,7 @@ from vslam_fg.geometry.camera import (
     cam_R_world,
     camera_centres,
     project,
-    project_jacobian,
+    project_in_front,
     world_to_camera,
 )
 
@@ -94,12 +94,7 @@ def _dlt(
     """Return the DLT point and "", or NaN and the reason it failed (see :func:`triangulate`)."""
     R = cam_R_world(world_T_robot, mount)
     centres = camera_centres(world_T_robot, mount)
-    cams = []
-    for Rk, ck in zip(R, centres, strict=True):
-        T = np.eye(4)
-        T[:3, :3] = Rk.T
-        T[:3, 3] = ck
-        cams.append(gtsam.Pose3(T))
+    cams = [gtsam.Pose3(gtsam.Rot3(Rk.T), ck) for Rk, ck in zip(R, centres, strict=True)]
     cal = gtsam.Cal3_S2(camera.fx_px, camera.fy_px, 0.0, camera.cx_px, camera.cy_px)
     try:
         X = gtsam.triangulatePoint3(cams, cal, list(uv_px))  # optimize=False: DLT only
@@ -146,7 +141,8 @@ def refine_point(
 
     The residual is :func:`~vslam_fg.geometry.camera.project` of the camera-frame point
     ``cam_R_world (X - c)`` and its Jacobian
-    :func:`~vslam_fg.geometry.camera.project_jacobian` composed with ``cam_R_world``.
+    :func:`~vslam_fg.geometry.camera.project_jacobian` composed with ``cam_R_world`` (both
+    from :func:`~vslam_fg.geometry.camera.project_in_front`).
 
     Args:
         camera: intrinsics.
@@ -166,10 +162,11 @@ def refine_point(
     centres = camera_centres(poses, mount)
     for _ in range(iters):
         cam_p = np.einsum("nij,nj->ni", R, X[None, :] - centres)
-        if np.any(cam_p[:, 2] <= 1e-6):
+        if not cam_p[:, 2].min() > 1e-6:
             break
-        r = (project(camera, cam_p) - uv).reshape(-1)
-        J = (project_jacobian(camera, cam_p) @ R).reshape(-1, 3)
+        pred, Jproj = project_in_front(camera, cam_p)
+        r = (pred - uv).reshape(-1)
+        J = (Jproj @ R).reshape(-1, 3)
         H = J.T @ J
         try:
             dx = np.linalg.solve(H + 1e-9 * np.trace(H) * np.eye(3), -J.T @ r)

@@ -408,6 +408,34 @@ def project_jacobian(camera: PinholeCamera, cam_p: ArrayLike) -> FloatArray:
     return np.stack([row_u, row_v], axis=-2)
 
 
+def project_in_front(camera: PinholeCamera, cam_p: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """:func:`project` and :func:`project_jacobian` of points known to lie in front, at once.
+
+    The same numbers as the two functions for ``z > 0`` (the same formulas), with one
+    ``1 / z`` and no masking: for inner loops (Gauss-Newton) that have checked the depths.
+
+    Args:
+        camera: intrinsics.
+        cam_p: (N, 3) camera-frame points, every ``z > 0``.
+
+    Returns:
+        uv_px (N, 2) and the Jacobian (N, 2, 3).
+    """
+    x, y, z = cam_p[:, 0], cam_p[:, 1], cam_p[:, 2]
+    inv_z = 1.0 / z
+    n = cam_p.shape[0]
+    uv = np.empty((n, 2))
+    uv[:, 0] = camera.cx_px + camera.fx_px * x * inv_z
+    uv[:, 1] = camera.cy_px + camera.fy_px * y * inv_z
+    J = np.zeros((n, 2, 3))
+    z2 = z**2
+    J[:, 0, 0] = camera.fx_px / z
+    J[:, 0, 2] = -camera.fx_px * x / z2
+    J[:, 1, 1] = camera.fy_px / z
+    J[:, 1, 2] = -camera.fy_px * y / z2
+    return uv, J
+
+
 def world_to_pixels(
     camera: PinholeCamera, mount: CameraMount, world_T_robot: ArrayLike, world_p: ArrayLike
 ) -> FloatArray:

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
@@ -70,7 +71,7 @@ def build_maps(
     if images is not None and images.t_ns.shape[0] > 1:
         tol_ns = int(np.median(np.diff(images.t_ns)) // 2)
     est_ids = {int(i) for i in np.asarray(landmarks.id).tolist()}
-    # pass 1: choose keyframes, read their images, cut each landmark's first appearance patch
+    # pass 1: choose keyframes and the images nearest them
     chosen: list[tuple[int, Any, Any, Any, Any]] = []
     patches: dict[int, Any] = {}
     last_pose: Any = None
@@ -93,18 +94,35 @@ def build_maps(
                 landmark_ids=ids,
             ):
                 continue
-            image = None
+            image_path = None
             if images is not None and robot_dir is not None and images.t_ns.shape[0]:
                 j = int(np.argmin(np.abs(images.t_ns - int(t))))
                 if abs(int(images.t_ns[j]) - int(t)) <= tol_ns:
-                    image = read_gray(robot_dir / images.relpath[j])
-                    for lid, p in zip(ids.tolist(), uv, strict=True):
-                        if int(lid) not in patches:
-                            patch = appearance_patch(image, p)
-                            if patch is not None:
-                                patches[int(lid)] = patch
-            chosen.append((k, t, pose, (ids, uv), image))
+                    image_path = robot_dir / images.relpath[j]
+            chosen.append((k, t, pose, (ids, uv), image_path))
             last_pose, last_ids = pose, ids
+    # read the chosen images (OpenCV decodes outside the interpreter lock: two threads), then
+    # cut each landmark's first appearance patch in keyframe order
+    topo = maps.params.topo
+
+    def read_and_thumbnail(path: Path) -> tuple[NDArray[np.uint8], bytes]:
+        image = read_gray(path)
+        return image, keyframe_thumbnail(image, topo)
+
+    paths = list(dict.fromkeys(c[4] for c in chosen if c[4] is not None))
+    with ThreadPoolExecutor(max_workers=2) as pool:
+        read = dict(zip(paths, pool.map(read_and_thumbnail, paths), strict=True))
+    for i, (k, t, pose, (ids, uv), image_path) in enumerate(chosen):
+        if image_path is None:
+            continue
+        image, thumb = read[image_path]
+        chosen[i] = (k, t, pose, (ids, uv), thumb)
+        for lid, p in zip(ids.tolist(), uv, strict=True):
+            if int(lid) not in patches:
+                patch = appearance_patch(image, p)
+                if patch is not None:
+                    patches[int(lid)] = patch
+    read.clear()  # the images; the thumbnails stay in ``chosen``
     size = maps.params.feature.appearance_bytes
     appearance = np.zeros((landmarks.id.shape[0], size), dtype=np.uint8)
     n_app = 0
@@ -126,7 +144,7 @@ def build_maps(
     known = {int(i) for i in np.asarray(lm.inserted).tolist()}
     n_kf = 0
     n_thumbs = 0
-    for k, t, pose, (ids, uv), image in chosen:
+    for k, t, pose, (ids, uv), thumb in chosen:
         keep = np.array([int(i) in known for i in ids.tolist()], dtype=bool)
         res = maps.add_keyframe(
             key=int(keyframe_keys[k]),
@@ -135,11 +153,11 @@ def build_maps(
             pose_xyt=pose,
             landmark_id=ids[keep],
             uv_px=uv[keep],
-            thumbnail_jpeg=None if image is None else keyframe_thumbnail(image, maps.params.topo),
+            thumbnail_jpeg=thumb,
         )
         if res.inserted:
             n_kf += 1
-            n_thumbs += int(image is not None)
+            n_thumbs += int(thumb is not None)
     report = {
         "landmarks_inserted": int(lm.inserted.shape[0]),
         "landmarks_rejected": int(lm.rejected.shape[0]) + n_over_budget,
