@@ -80,3 +80,15 @@ def test_log_exp_round_trip_and_match_gtsam(poses: np.ndarray) -> None:
     for p, v in zip(poses[:10], xi[:10], strict=True):
         ref = gtsam.Pose2.Logmap(gtsam.Pose2(*p))
         assert np.allclose(v, ref, atol=1e-10)
+
+
+def test_single_pose_path_gives_the_numbers_of_the_array_path() -> None:
+    """compose / inverse / between on one (3,) pose take a float path: the same numbers."""
+    rng = np.random.default_rng(11)
+    a = np.c_[rng.normal(0, 5, (500, 2)), rng.uniform(-7, 7, 500)]
+    b = np.c_[rng.normal(0, 5, (500, 2)), rng.uniform(-7, 7, 500)]
+    many_c, many_i, many_b = se2.compose(a, b), se2.inverse(a), se2.between(a, b)
+    for k in range(a.shape[0]):
+        np.testing.assert_array_equal(se2.compose(a[k], b[k]), many_c[k])
+        np.testing.assert_array_equal(se2.inverse(a[k]), many_i[k])
+        np.testing.assert_array_equal(se2.between(a[k], b[k]), many_b[k])

@@ -1,4 +1,4 @@
-"""Estimator runs in a worker pool give the records of the runs one after the other."""
+"""Estimator runs and figures in a worker pool give what the runs one after the other give."""
 
 from __future__ import annotations
 
@@ -40,7 +40,7 @@ def test_pooled_runs_write_the_same_trajectories_maps_and_scores(tmp_path: Path)
     config = load_replay_config("default")
     estimators = ["isam2", "ekf", "dead_reckoning"]
     one = replay_job(
-        ds, estimators, tmp_path / "one", config, plots=False, map_out=tmp_path / "a.vsfgmap"
+        ds, estimators, tmp_path / "one", config, plots=True, map_out=tmp_path / "a.vsfgmap"
     )
     ctx = multiprocessing.get_context("forkserver")
     with ProcessPoolExecutor(max_workers=2, mp_context=ctx) as pool:
@@ -49,7 +49,7 @@ def test_pooled_runs_write_the_same_trajectories_maps_and_scores(tmp_path: Path)
             estimators,
             tmp_path / "two",
             config,
-            plots=False,
+            plots=True,
             map_out=tmp_path / "b.vsfgmap",
             pool=pool,
         )
@@ -59,3 +59,7 @@ def test_pooled_runs_write_the_same_trajectories_maps_and_scores(tmp_path: Path)
         a = (tmp_path / "one" / est / "robot0.tum").read_bytes()
         assert a == (tmp_path / "two" / est / "robot0.tum").read_bytes(), est
     assert (tmp_path / "a.vsfgmap").read_bytes() == (tmp_path / "b.vsfgmap").read_bytes()
+    figures = [Path(f).relative_to(tmp_path / "one") for f in one["figures"]]
+    assert figures and figures == [Path(f).relative_to(tmp_path / "two") for f in two["figures"]]
+    for f in figures:  # drawn in the worker, the same picture
+        assert (tmp_path / "one" / f).read_bytes() == (tmp_path / "two" / f).read_bytes(), f

@@ -70,6 +70,27 @@ def _as_pose(p: ArrayLike) -> FloatArray:
     return arr
 
 
+def _one_pose(p: ArrayLike) -> tuple[float, float, float] | None:
+    """The three floats of a single float64 pose array (3,), else None (the general path)."""
+    if type(p) is np.ndarray and p.shape == (3,) and p.dtype == np.float64:
+        x, y, t = p.tolist()
+        return x, y, t
+    return None
+
+
+def _compose_floats(p: tuple[float, float, float], q: tuple[float, float, float]) -> FloatArray:
+    # the array path's formulas, in the same order, on Python floats (no numpy overhead)
+    c, s = math.cos(p[2]), math.sin(p[2])
+    return np.array(
+        [p[0] + c * q[0] - s * q[1], p[1] + s * q[0] + c * q[1], wrap_angle(p[2] + q[2])]
+    )
+
+
+def _inverse_floats(p: tuple[float, float, float]) -> tuple[float, float, float]:
+    c, s = math.cos(p[2]), math.sin(p[2])
+    return (-c * p[0] - s * p[1], s * p[0] - c * p[1], wrap_angle(-p[2]))
+
+
 def compose(a_T_b: ArrayLike, b_T_c: ArrayLike) -> FloatArray:
     """Compose two poses: ``a_T_c = a_T_b * b_T_c``.
 
@@ -80,6 +101,9 @@ def compose(a_T_b: ArrayLike, b_T_c: ArrayLike) -> FloatArray:
     Returns:
         a_T_c: (..., 3), angle wrapped.
     """
+    one_p, one_q = _one_pose(a_T_b), _one_pose(b_T_c)
+    if one_p is not None and one_q is not None:
+        return _compose_floats(one_p, one_q)
     p = _as_pose(a_T_b)
     q = _as_pose(b_T_c)
     c = np.cos(p[..., 2])
@@ -99,6 +123,9 @@ def inverse(a_T_b: ArrayLike) -> FloatArray:
     Returns:
         b_T_a: (..., 3).
     """
+    one = _one_pose(a_T_b)
+    if one is not None:
+        return np.array(_inverse_floats(one))
     p = _as_pose(a_T_b)
     c = np.cos(p[..., 2])
     s = np.sin(p[..., 2])
@@ -117,6 +144,9 @@ def between(w_T_a: ArrayLike, w_T_b: ArrayLike) -> FloatArray:
     Returns:
         a_T_b: (..., 3).
     """
+    one_a, one_b = _one_pose(w_T_a), _one_pose(w_T_b)
+    if one_a is not None and one_b is not None:
+        return _compose_floats(_inverse_floats(one_a), one_b)
     return compose(inverse(w_T_a), w_T_b)
 
 

@@ -313,8 +313,9 @@ def replay_job(
             image files) or ``auto`` (per robot: features when recorded, else images).
         seed: seed of the tracker's RANSAC (the images path).
         pool: run the estimators on recorded features in its worker processes, beside the
-            first one and the maker of the maps (which run here); the records are the same,
-            only the wall-clock figures differ. None: one after the other, here.
+            first one and the maker of the maps (which run here), and draw the figures there
+            while the maps are saved; the records are the same, only the wall-clock figures
+            differ. None: one after the other, here.
 
     Returns:
         The content of ``metrics.json``.
@@ -370,18 +371,21 @@ def replay_job(
             map_features=map_features,
             pool=pool,
         )
+        map_makers: dict[str, tuple[RobotData, RunRecord, Estimator, int | None]] = {}
         for robot_name, rd, rec, est, key_robot, rebuilds in runs:
-            if robot_name in map_paths and robot_name not in maps_written and rec.smoothed:
+            if robot_name in map_paths and robot_name not in map_makers and rec.smoothed:
                 assert est is not None  # the maker of the maps runs in this process
-                maps_written[robot_name] = _save_maps(
-                    map_paths[robot_name],
-                    rd,
-                    rec,
-                    est,
-                    key_robot,
-                    image_root(Path(folder), dataset, rd),
-                    appearances.get(robot_name),
-                )
+                map_makers[robot_name] = (rd, rec, est, key_robot)
+                if pool is None:  # else after the runs, beside the figures
+                    maps_written[robot_name] = _save_maps(
+                        map_paths[robot_name],
+                        rd,
+                        rec,
+                        est,
+                        key_robot,
+                        image_root(Path(folder), dataset, rd),
+                        appearances.get(robot_name),
+                    )
             write_tum(rec.online, run.file(f"{rec.estimator}/{robot_name}.tum"))
             if rec.smoothed is not None:
                 write_tum(rec.smoothed, run.file(f"{rec.estimator}/{robot_name}_smoothed.tum"))
@@ -399,6 +403,23 @@ def replay_job(
             results[rec.estimator][robot_name] = scores
             figures_input[robot_name].append((rd, rec))
             log.info("%s %s: done in %.1f s", rec.estimator, robot_name, rec.wall_s)
+        plotting: Future[list[Path]] | None = None
+        if plots and pool is not None:
+            plotting = pool.submit(
+                _plot, run.path, dataset, figures_input, skip_landmarks=images_path
+            )
+        for robot_name, (rd, rec, est, key_robot) in map_makers.items():
+            if robot_name not in maps_written:
+                maps_written[robot_name] = _save_maps(
+                    map_paths[robot_name],
+                    rd,
+                    rec,
+                    est,
+                    key_robot,
+                    image_root(Path(folder), dataset, rd),
+                    appearances.get(robot_name),
+                )
+        map_makers.clear()
         has_truth = any(dataset.robots[r].groundtruth is not None for r in names)
         metrics_doc: dict[str, Any] = {
             "dataset": str(folder),
@@ -434,7 +455,11 @@ def replay_job(
             run.file("config.toml"), tomli_w.dumps(_toml_safe(to_table(config))).encode()
         )
         if plots:
-            figs = _plot(run.path, dataset, figures_input, skip_landmarks=images_path)
+            figs = (
+                plotting.result()
+                if plotting is not None
+                else _plot(run.path, dataset, figures_input, skip_landmarks=images_path)
+            )
             for f in figs:
                 run.add(f)
             metrics_doc["figures"] = [str(p) for p in figs]
