@@ -46,6 +46,27 @@ class DriveFrames:
     goal_mapped: NDArray[np.bool_]
 
 
+def gif_palette(frames: list[NDArray[np.uint8]], *, colors: int = 128, samples: int = 8) -> Any:
+    """One palette for a whole GIF: median cut over a montage of evenly spaced frames.
+
+    Quantising each frame to this palette (no dithering) costs a table look-up instead of a
+    median cut per frame, and the colours do not flicker between frames.
+
+    Args:
+        frames: (H, W, 3) uint8 RGB frames, all of one size.
+        colors: palette size.
+        samples: frames the palette is built from.
+
+    Returns:
+        A PIL palette image (mode ``P``).
+    """
+    from PIL import Image
+
+    pick = np.unique(np.linspace(0, len(frames) - 1, min(samples, len(frames))).round())
+    montage = np.concatenate([frames[int(i)] for i in pick], axis=0)
+    return Image.fromarray(montage).quantize(colors=colors, method=Image.Quantize.MEDIANCUT)
+
+
 def save_drive_gif(
     path: Path,
     world: World,
@@ -125,16 +146,19 @@ def save_drive_gif(
         title.set_text(f"t = {frames.t_s[k]:5.1f} s, to goal {g + 1} ({kind})")
         for artist in (im, trail, robot, title):
             fig.draw_artist(artist)
-        rgb = np.asarray(canvas.buffer_rgba())[..., :3]
-        images.append(Image.fromarray(rgb).quantize(colors=128, method=Image.Quantize.MEDIANCUT))
+        images.append(np.asarray(canvas.buffer_rgba())[..., :3].copy())
         if progress is not None and k % 10 == 0:
-            progress(k / n)
+            progress(0.9 * k / n)
+    palette = gif_palette(images)
+    frames_p = [
+        Image.fromarray(rgb).quantize(palette=palette, dither=Image.Dither.NONE) for rgb in images
+    ]
     buf = io.BytesIO()
-    images[0].save(
+    frames_p[0].save(
         buf,
         format="GIF",
         save_all=True,
-        append_images=images[1:],
+        append_images=frames_p[1:],
         duration=round(1000 / max(1, int(fps))),
         loop=0,
     )
