@@ -32,6 +32,7 @@ analytic Jacobians w.r.t. the pose and the point (:func:`world_to_pixels_jacobia
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 from typing import Literal
@@ -169,11 +170,20 @@ class CameraMount:
             raise ConfigError(f"camera mount must be finite, got {self}")
 
     def robot_T_cam(self) -> FloatArray:
-        """Return the 4x4 homogeneous transform robot <- camera (DESIGN.md convention)."""
-        T = np.eye(4)
-        T[:3, :3] = ROBOT_R_CAM_FORWARD
-        T[:3, 3] = [self.forward_m, 0.0, self.height_m]
-        return T
+        """Return the 4x4 homogeneous transform robot <- camera (DESIGN.md convention).
+
+        A fresh copy of a matrix made once per mount (the frames below ask for it per call).
+        """
+        return _robot_T_cam(self.forward_m, self.height_m).copy()
+
+
+@functools.lru_cache(maxsize=64)
+def _robot_T_cam(forward_m: float, height_m: float) -> FloatArray:
+    T = np.eye(4)
+    T[:3, :3] = ROBOT_R_CAM_FORWARD
+    T[:3, 3] = [forward_m, 0.0, height_m]
+    T.setflags(write=False)
+    return T
 
 
 # --------------------------------------------------------------------------- frames
@@ -182,13 +192,13 @@ class CameraMount:
 def _rot_z_t(theta: FloatArray) -> FloatArray:
     """Return ``Rz(theta)^T`` (world -> robot rotation), shape ``theta.shape + (3, 3)``."""
     c, s = np.cos(theta), np.sin(theta)
-    zero, one = np.zeros_like(c), np.ones_like(c)
-    rows = [
-        np.stack([c, s, zero], axis=-1),
-        np.stack([-s, c, zero], axis=-1),
-        np.stack([zero, zero, one], axis=-1),
-    ]
-    return np.stack(rows, axis=-2)
+    R = np.zeros((*np.shape(c), 3, 3))
+    R[..., 0, 0] = c
+    R[..., 0, 1] = s
+    R[..., 1, 0] = -s
+    R[..., 1, 1] = c
+    R[..., 2, 2] = 1.0
+    return R
 
 
 def cam_R_world(world_T_robot: ArrayLike, mount: CameraMount | None = None) -> FloatArray:
