@@ -9,7 +9,13 @@ import pytest
 from matplotlib.figure import Figure
 from PIL import Image
 
-from vslam_fg.jobs.demo import drive_frames, goal_views
+from vslam_fg.jobs.demo import (
+    DrivePath,
+    drive_frame_poses,
+    drive_frames,
+    goal_views,
+    render_drive_views,
+)
 from vslam_fg.maps import MapSet, apply_delta, delta
 from vslam_fg.pipeline.demo import DemoParams, GoalRun, choose_demo_goals, drive_goals_recorded
 from vslam_fg.plots.animate import save_drive_gif
@@ -107,6 +113,12 @@ def test_figures_and_gif_are_written(driven: Setup, tmp_path: Path) -> None:
     frames = drive_frames(sc, runs, n_frames=6, image_stride=4)
     assert frames.images.shape == (6, 120, 160, 3)
     assert np.allclose(frames.world_T_robot[-1], runs[-1].true_xyt[-1])
+    # the demo renders the views in two halves (worker and main): the same frames
+    poses = drive_frame_poses([DrivePath.of(r) for r in runs], 6)
+    halves = [render_drive_views(sc, part, image_stride=4) for part in (poses[:3], poses[3:])]
+    split = drive_frames(sc, runs, n_frames=6, image_stride=4, images=np.concatenate(halves))
+    np.testing.assert_array_equal(split.images, frames.images)
+    np.testing.assert_array_equal(split.world_T_robot, frames.world_T_robot)
     gif = save_drive_gif(tmp_path / "drive.gif", sc.world, frames, fps=5, dpi=60)
     with Image.open(gif) as im:
         assert im.n_frames == 6

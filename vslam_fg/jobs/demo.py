@@ -157,41 +157,23 @@ def drive_frames(
     n_frames: int,
     image_stride: int = 2,
     robot_index: int = 0,
-    progress: Progress | None = None,
+    images: NDArray[np.uint8] | None = None,
 ) -> DriveFrames:
     """Sample the recorded drive uniformly in time and render the camera view of each frame.
 
-    The last frame is the end of the drive (the final servoed pose).
+    The last frame is the end of the drive (the final servoed pose). ``images``: the views
+    at :func:`drive_frame_poses`, already rendered (:func:`render_drive_views`).
     """
-    from vslam_fg.sim.render import render_view_rgb
-
-    robot = scenario.robots[robot_index]
-    ts = [r.t_ns for r in runs]
-    xs = [r.true_xyt for r in runs]
-    t_all = np.concatenate(ts) if ts else np.zeros(1, np.int64)
-    x_all = np.concatenate(xs) if xs else np.zeros((1, 3))
-    g_all = np.concatenate([np.full(t.shape[0], i, np.int64) for i, t in enumerate(ts)])
-    pick = np.unique(np.linspace(0, t_all.shape[0] - 1, n_frames).round().astype(np.int64))
-    s = int(image_stride)
-    images = []
-    for k, j in enumerate(pick.tolist()):
-        img = render_view_rgb(
-            scenario.world,
-            robot.camera,
-            robot.mount,
-            x_all[j],
-            max_incidence_deg=scenario.features.max_incidence_deg,
+    t_all, x_all, g_all, pick = _drive_samples(runs, n_frames)
+    if images is None:
+        images = render_drive_views(
+            scenario, x_all[pick], image_stride=image_stride, robot_index=robot_index
         )
-        images.append(img[::s, ::s])
-        if progress is not None and k % 10 == 0:
-            progress(k / pick.shape[0])
-    if progress is not None:
-        progress(1.0)
     return DriveFrames(
         t_s=(t_all[pick] - t_all[0]).astype(np.float64) * 1e-9,
         world_T_robot=x_all[pick].copy(),
         goal_index=g_all[pick],
-        images=np.stack(images).astype(np.uint8),
+        images=np.asarray(images, np.uint8),
         path_xyt=x_all.copy(),
         path_index=pick.copy(),
         goals_xyt=np.stack([np.asarray(r.goal.world_T_goal, np.float64) for r in runs]),
@@ -199,21 +181,43 @@ def drive_frames(
     )
 
 
-def animate_drive(
-    scenario: Scenario, paths: list[DrivePath], params: DemoParams, path: Path
-) -> tuple[Path, int]:
-    """Render the drive's frames and save the GIF (the demo runs it in its figure worker).
+def _drive_samples(
+    runs: Sequence[GoalRun | DrivePath], n_frames: int
+) -> tuple[IntArray, FloatArray, IntArray, IntArray]:
+    ts = [r.t_ns for r in runs]
+    xs = [r.true_xyt for r in runs]
+    t_all = np.concatenate(ts) if ts else np.zeros(1, np.int64)
+    x_all = np.concatenate(xs) if xs else np.zeros((1, 3))
+    g_all = np.concatenate([np.full(t.shape[0], i, np.int64) for i, t in enumerate(ts)])
+    pick = np.unique(np.linspace(0, t_all.shape[0] - 1, n_frames).round().astype(np.int64))
+    return t_all, x_all, g_all, pick
 
-    Returns:
-        The GIF's path and its number of frames.
-    """
-    from vslam_fg.plots.animate import save_drive_gif
 
-    frames = drive_frames(
-        scenario, paths, n_frames=params.gif_frames, image_stride=params.gif_image_stride
-    )
-    gif = save_drive_gif(path, scenario.world, frames, fps=params.gif_fps, dpi=params.gif_dpi)
-    return gif, int(frames.t_s.shape[0])
+def drive_frame_poses(runs: Sequence[GoalRun | DrivePath], n_frames: int) -> FloatArray:
+    """The true poses of the animation's frames, (F, 3) (see :func:`drive_frames`)."""
+    _, x_all, _, pick = _drive_samples(runs, n_frames)
+    return np.asarray(x_all[pick], np.float64)
+
+
+def render_drive_views(
+    scenario: Scenario, poses_xyt: FloatArray, *, image_stride: int = 2, robot_index: int = 0
+) -> NDArray[np.uint8]:
+    """Render the colour camera view at each pose, keeping every ``image_stride``-th pixel."""
+    from vslam_fg.sim.render import render_view_rgb
+
+    robot = scenario.robots[robot_index]
+    s = int(image_stride)
+    views = [
+        render_view_rgb(
+            scenario.world,
+            robot.camera,
+            robot.mount,
+            pose,
+            max_incidence_deg=scenario.features.max_incidence_deg,
+        )[::s, ::s]
+        for pose in np.asarray(poses_xyt, np.float64).reshape(-1, 3)
+    ]
+    return np.stack(views).astype(np.uint8)
 
 
 def _warm_figure_worker() -> None:
@@ -360,8 +364,25 @@ def _demo(
     nav_dir = out / "navigation"
     nav_dir.mkdir(parents=True, exist_ok=True)
     run.add_dir("navigation")
+    # the GIF: its views rendered half in the worker, half here; then drawn in the worker
+    # while Figs. 7-9 are drawn here
+    from vslam_fg.plots.animate import save_drive_gif
+
+    paths = [DrivePath.of(r) for r in runs]
+    poses = drive_frame_poses(paths, dp.gif_frames)
+    half = poses.shape[0] // 2
+    stride = dp.gif_image_stride
+    first_views = worker.submit(render_drive_views, sc, poses[:half], image_stride=stride)
+    last_views = render_drive_views(sc, poses[half:], image_stride=stride)
+    frames = drive_frames(
+        sc,
+        paths,
+        n_frames=dp.gif_frames,
+        image_stride=stride,
+        images=np.concatenate([first_views.result(), last_views]),
+    )
     gif_job = worker.submit(
-        animate_drive, sc, [DrivePath.of(r) for r in runs], dp, nav_dir / "drive.gif"
+        save_drive_gif, nav_dir / "drive.gif", sc.world, frames, fps=dp.gif_fps, dpi=dp.gif_dpi
     )
     records = [r.record for r in runs]
     views = [goal_views(sc, maps, truth, r) for r in runs]
@@ -379,7 +400,7 @@ def _demo(
         )
     )
     with bars("animate") as bar:
-        gif, n_gif_frames = gif_job.result()
+        gif, n_gif_frames = gif_job.result(), int(frames.t_s.shape[0])
         bar(1.0)
     overview = run.add(overview_job.result())
     walls["figures_s"] = time.perf_counter() - t3
