@@ -372,20 +372,25 @@ def replay_job(
             pool=pool,
         )
         map_makers: dict[str, tuple[RobotData, RunRecord, Estimator, int | None]] = {}
+
+        def save_maps_of(robot_name: str) -> None:
+            rd_m, rec_m, est_m, key_m = map_makers[robot_name]
+            maps_written[robot_name] = _save_maps(
+                map_paths[robot_name],
+                rd_m,
+                rec_m,
+                est_m,
+                key_m,
+                image_root(Path(folder), dataset, rd_m),
+                appearances.get(robot_name),
+            )
+
         for robot_name, rd, rec, est, key_robot, rebuilds in runs:
             if robot_name in map_paths and robot_name not in map_makers and rec.smoothed:
                 assert est is not None  # the maker of the maps runs in this process
                 map_makers[robot_name] = (rd, rec, est, key_robot)
                 if pool is None:  # else after the runs, beside the figures
-                    maps_written[robot_name] = _save_maps(
-                        map_paths[robot_name],
-                        rd,
-                        rec,
-                        est,
-                        key_robot,
-                        image_root(Path(folder), dataset, rd),
-                        appearances.get(robot_name),
-                    )
+                    save_maps_of(robot_name)
             write_tum(rec.online, run.file(f"{rec.estimator}/{robot_name}.tum"))
             if rec.smoothed is not None:
                 write_tum(rec.smoothed, run.file(f"{rec.estimator}/{robot_name}_smoothed.tum"))
@@ -408,17 +413,9 @@ def replay_job(
             plotting = pool.submit(
                 _plot, run.path, dataset, figures_input, skip_landmarks=images_path
             )
-        for robot_name, (rd, rec, est, key_robot) in map_makers.items():
+        for robot_name in map_makers:
             if robot_name not in maps_written:
-                maps_written[robot_name] = _save_maps(
-                    map_paths[robot_name],
-                    rd,
-                    rec,
-                    est,
-                    key_robot,
-                    image_root(Path(folder), dataset, rd),
-                    appearances.get(robot_name),
-                )
+                save_maps_of(robot_name)
         map_makers.clear()
         has_truth = any(dataset.robots[r].groundtruth is not None for r in names)
         metrics_doc: dict[str, Any] = {
