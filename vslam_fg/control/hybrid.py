@@ -218,7 +218,8 @@ def hybrid_step(
         )
 
     inside = e <= params.pos_tol_m and abs(phi) <= params.heading_tol_rad
-    certain = certain_enough(cov, params)
+    std_m = position_std_m(cov)  # once: the certainty test and the speed scale use it
+    certain = certain_enough(cov, params, std_m=std_m)
     if inside and certain:
         return finish(state, state.mode, 0.0, 0.0, status="reached")
     band = params.reach_hold_factor
@@ -250,7 +251,7 @@ def hybrid_step(
         state = evolve_state(state, leg_hold_s=0.0)
     if t > params.timeout_s:
         return finish(state, state.mode, 0.0, 0.0, status="timeout")
-    scale = covariance_speed_scale(cov, params)
+    scale = covariance_speed_scale(cov, params, std_m=std_m)
     if scale == 0.0:
         return finish(state, state.mode, 0.0, 0.0, status="refused", scale=0.0)
     v_cap = params.v_max_mps * scale

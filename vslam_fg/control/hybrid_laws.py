@@ -24,12 +24,15 @@ from vslam_fg.errors import ConfigError
 from vslam_fg.geometry.se2 import wrap_angle
 
 
-def covariance_speed_scale(cov: ArrayLike | None, params: HybridParams) -> float:
+def covariance_speed_scale(
+    cov: ArrayLike | None, params: HybridParams, *, std_m: float | None = None
+) -> float:
     """Return the speed factor for a 3x3 pose covariance: 1, ``slow_factor`` or 0 (refuse).
 
     The position std is the square root of the largest eigenvalue of the 2x2 position block
     (m). Above ``refuse_std_m`` the controller refuses (0); above ``slow_std_m`` it slows down.
-    A missing covariance means full speed; a non-finite one refuses.
+    A missing covariance means full speed; a non-finite one refuses. ``std_m``: that std,
+    when the caller has it (:func:`position_std_m` of ``cov``).
     """
     if cov is None:
         return 1.0
@@ -38,7 +41,7 @@ def covariance_speed_scale(cov: ArrayLike | None, params: HybridParams) -> float
         raise ConfigError(f"pose covariance must be 3x3, got {c.shape}")
     if not np.all(np.isfinite(c)):
         return 0.0
-    std = position_std_m(c)
+    std = position_std_m(c) if std_m is None else std_m
     if std > params.refuse_std_m:
         return 0.0
     if std > params.slow_std_m:
@@ -58,12 +61,18 @@ def position_std_m(cov: ArrayLike | None) -> float:
     return math.sqrt(max(float(np.linalg.eigvalsh(pos)[-1]), 0.0))
 
 
-def certain_enough(cov: ArrayLike | None, params: HybridParams) -> bool:
-    """Tell whether ``reach_sigma`` position stds fit in ``reach_bound_factor * pos_tol_m``."""
+def certain_enough(
+    cov: ArrayLike | None, params: HybridParams, *, std_m: float | None = None
+) -> bool:
+    """Tell whether ``reach_sigma`` position stds fit in ``reach_bound_factor * pos_tol_m``.
+
+    ``std_m``: :func:`position_std_m` of ``cov``, when the caller has it.
+    """
     if params.reach_sigma <= 0:
         return True
     bound = params.reach_bound_factor * params.pos_tol_m
-    return params.reach_sigma * position_std_m(cov) <= bound
+    std = position_std_m(cov) if std_m is None else std_m
+    return params.reach_sigma * std <= bound
 
 
 def saturate_command(v: float, w: float, v_max: float, w_max: float) -> tuple[float, float]:

@@ -95,7 +95,23 @@ class OdometrySteps:
 def steps_from_wheel_angles(
     t_ns: IntArray, angles_rl: FloatArray, params: WheelParams, noise: WheelNoise
 ) -> OdometrySteps:
-    """Difference accumulated wheel angles (rad) into increments (eq. u1, u2 times dt)."""
+    """Difference accumulated wheel angles (rad) into increments (eq. u1, u2 times dt).
+
+    One step (two samples, a simulated robot's tick) takes a float path with the same
+    formulas, in the same order.
+    """
+    if t_ns.shape[0] == 2 and angles_rl.shape == (2, 2):
+        (r0, l0), (r1, l1) = angles_rl.tolist()
+        dr, dl = r1 - r0, l1 - l0
+        dt1 = float(int(t_ns[1]) - int(t_ns[0])) * 1e-9
+        R, L = params.wheel_radius_m, params.axle_length_m
+        return OdometrySteps(
+            t0_ns=t_ns[:-1],
+            t1_ns=t_ns[1:],
+            ds_m=np.array([R * (dr + dl) / 2.0]),
+            dtheta_rad=np.array([R * (dr - dl) / L]),
+            cov=odometry_covariance(params, noise, dr, dl, dt1)[None],
+        )
     d = np.diff(angles_rl, axis=0)
     dt = np.diff(t_ns).astype(np.float64) * 1e-9
     R, L = params.wheel_radius_m, params.axle_length_m

@@ -81,7 +81,7 @@ def encoder_step(
         sinc = math.sin(dth) / dth
         cosc = 2.0 * math.sin(dth / 2.0) ** 2 / dth
     dx, dy = ds * sinc, ds * cosc
-    x, y, th = (float(v) for v in np.asarray(pose_xyt, dtype=np.float64).reshape(3))
+    x, y, th = np.asarray(pose_xyt, dtype=np.float64).reshape(3).tolist()
     c, s = math.cos(th), math.sin(th)
     nxt = np.array([x + c * dx - s * dy, y + s * dx + c * dy, float(wrap_angle(th + dth))])
     return nxt, (dphi_r, dphi_l), (ds / dt_s, dth / dt_s)
