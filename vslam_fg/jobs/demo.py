@@ -220,13 +220,6 @@ def render_drive_views(
     return np.stack(views).astype(np.uint8)
 
 
-def _warm_figure_worker() -> None:
-    """Import the plotting and rendering modules in the figure worker (while the demo runs)."""
-    import vslam_fg.plots.animate
-    import vslam_fg.plots.figures
-    import vslam_fg.sim.render  # noqa: F401
-
-
 def demo_job(
     *,
     scenario: str | Path | Scenario = "office",
@@ -277,15 +270,16 @@ def demo_job(
 def _figure_worker() -> Iterator[Executor]:
     """One worker process for the figures that need nothing more of the run (forkserver).
 
-    The overview is drawn there during the map stage and the GIF during Figs. 7-9, on the
-    second core; the worker imports matplotlib and the renderer while the simulation runs.
+    The worker starts with its first task, the overview, at the start of the map stage
+    (while the simulation runs, its renderers have the second core), and draws the overview,
+    replays dead reckoning and draws the replay's figures beside iSAM2, then renders half of
+    the GIF's views and draws the GIF beside Figs. 7-9.
     """
     import multiprocessing
     from concurrent.futures import ProcessPoolExecutor
 
     pool = ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("forkserver"))
     try:
-        pool.submit(_warm_figure_worker)
         yield pool
     finally:
         pool.shutdown(wait=True, cancel_futures=True)
