@@ -18,6 +18,10 @@
    features overlaid -- the top view of every trajectory, and a GIF of the drive
    (:mod:`vslam_fg.plots.animate`).
 
+A figure worker process (:func:`_figure_worker`) takes what needs nothing more of the run:
+the overview, the dead-reckoning replay and the replay's figures beside iSAM2, half of the
+GIF's views and the GIF beside Figs. 7-9. The outputs are those of one process.
+
 The images of the figures and the GIF are rendered from the recorded true poses
 (:func:`vslam_fg.sim.render.render_frame` is deterministic): they are what the simulated
 camera saw, without its pixel noise. Groundtruth appears only in scores and figures.
