@@ -98,6 +98,20 @@ def test_help_lists_the_commands(capsys: pytest.CaptureFixture[str]) -> None:
         assert cmd in text
 
 
+def test_replay_jobs_runs_the_estimators_in_workers_with_the_same_trajectories(
+    arena_dataset: Path, tmp_path: Path
+) -> None:
+    base = ["replay", str(arena_dataset), "--estimator", "isam2,ekf,dead_reckoning"]
+    base += ["--max-seconds", "20", "--no-progress", "--no-plots"]
+    assert main([*base, "--out", str(tmp_path / "one")]) == 0
+    assert main([*base, "--jobs", "3", "--out", str(tmp_path / "three")]) == 0
+    for est in ("isam2", "ekf", "dead_reckoning"):
+        one = (tmp_path / "one" / est / "robot0.tum").read_bytes()
+        assert one == (tmp_path / "three" / est / "robot0.tum").read_bytes(), est
+    rc = main([*base, "--jobs", "2", "--merge", "--out", str(tmp_path / "m")])
+    assert rc == 2  # --jobs does not apply to the team graph
+
+
 def test_replay_map_out_then_map_info_and_plot(
     arena_dataset: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:

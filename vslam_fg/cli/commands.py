@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import logging
 import math
@@ -103,6 +104,8 @@ def replay(args: argparse.Namespace) -> int:
     from vslam_fg.pipeline.setup import load_replay_config, parse_estimators
 
     if args.merge:
+        if int(args.jobs) > 1:
+            raise ConfigError("--jobs does not apply to --merge (the team is one graph)")
         return _replay_merged(args)
     for flag, used in (
         ("--sightings", args.sightings),
@@ -121,25 +124,38 @@ def replay(args: argparse.Namespace) -> int:
         [r.strip() for r in args.robots.split(",")] if args.robots not in (None, "all") else None
     )
 
-    doc = replay_job(
-        args.dataset,
-        estimators,
-        args.out,
-        config,
-        fmt=fmt,
-        robots=robots,
-        max_seconds=args.max_seconds,
-        rate_hz=args.score_rate,
-        plots=not args.no_plots,
-        progress=_bars(args),
-        map_out=args.map_out,
-        map_in=args.map,
-        rerun=args.rerun,
-        force=bool(args.force),
-        command=_command_line(),
-        frontend=args.frontend,
-        seed=0 if args.seed is None else int(args.seed),
-    )
+    with contextlib.ExitStack() as stack:
+        pool = None
+        if int(args.jobs) > 1:
+            import multiprocessing
+            from concurrent.futures import ProcessPoolExecutor
+
+            pool = stack.enter_context(
+                ProcessPoolExecutor(
+                    max_workers=int(args.jobs) - 1,
+                    mp_context=multiprocessing.get_context("forkserver"),
+                )
+            )
+        doc = replay_job(
+            args.dataset,
+            estimators,
+            args.out,
+            config,
+            fmt=fmt,
+            robots=robots,
+            max_seconds=args.max_seconds,
+            rate_hz=args.score_rate,
+            plots=not args.no_plots,
+            progress=_bars(args),
+            map_out=args.map_out,
+            map_in=args.map,
+            rerun=args.rerun,
+            force=bool(args.force),
+            command=_command_line(),
+            frontend=args.frontend,
+            seed=0 if args.seed is None else int(args.seed),
+            pool=pool,
+        )
     out_doc = {
         "out": str(Path(args.out)),
         "reader": doc["reader"],

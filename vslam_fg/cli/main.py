@@ -161,6 +161,14 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--no-plots", action="store_true", help="skip the figures")
     p.add_argument(
+        "--jobs",
+        type=positive_int,
+        default=1,
+        metavar="N",
+        help="run the estimators on recorded features in N processes (the first one and the "
+        "maker of --map-out here, the others and the figures in N-1 workers; default: 1)",
+    )
+    p.add_argument(
         "--merge",
         action="store_true",
         help="every robot (or --robots) jointly in one team iSAM2 graph, as 'team replay'",
