@@ -126,6 +126,29 @@ def _iter_runs(
     map_features: FeatureMap | None = None,
     pool: Executor | None = None,
 ) -> Iterator[tuple[str, RobotData, RunRecord, Estimator | None, int | None, int | None]]:
+    ahead: dict[tuple[str, str], Future[tuple[RunRecord, int | None]]] = {}
+    if pool is not None and rerun is None:
+        # recorded features: the runs are independent; every robot's others go to the pool now
+        here = _kept_here(estimators)
+        for r_index, robot_name in enumerate(robots):
+            rd = dataset.robots[robot_name]
+            if choose_frontend(frontend, rd) != "features":
+                continue
+            if max_seconds is not None:
+                rd = truncate(rd, max_seconds)
+            for est_name in estimators:
+                if est_name not in here:
+                    ahead[robot_name, est_name] = pool.submit(
+                        replay_in_worker,
+                        est_name,
+                        rd,
+                        odometry_steps(rd, config),
+                        list(observations(rd)),
+                        config,
+                        known if known is not None else dataset.landmarks,
+                        r_index if len(robots) > 1 else None,
+                        None if known is None else known.id,
+                    )
     for r_index, robot_name in enumerate(robots):
         rd = dataset.robots[robot_name]
         if max_seconds is not None:
@@ -147,28 +170,11 @@ def _iter_runs(
         tracked: list[Sighting] | None = None
         reid_stats: dict[str, Any] = {}
         key_robot = r_index if len(robots) > 1 else None
-        ahead: dict[str, Future[tuple[RunRecord, int | None]]] = {}
-        if pool is not None and kind == "features" and rerun is None:
-            # recorded features: the runs are independent; the others go to the pool now
-            here = _kept_here(estimators)
-            for est_name in estimators:
-                if est_name not in here:
-                    ahead[est_name] = pool.submit(
-                        replay_in_worker,
-                        est_name,
-                        rd,
-                        steps,
-                        obs,
-                        config,
-                        known if known is not None else dataset.landmarks,
-                        key_robot,
-                        None if known is None else known.id,
-                    )
         for est_name in estimators:
-            if est_name in ahead:
+            if (robot_name, est_name) in ahead:
                 ctx = progress(f"{est_name} {robot_name}") if progress else nullcontext(None)
                 with ctx as bar:
-                    rec, rebuilds = ahead[est_name].result()
+                    rec, rebuilds = ahead.pop((robot_name, est_name)).result()
                     if bar is not None:
                         bar(1.0)
                 yield robot_name, rd, rec, None, key_robot, rebuilds
