@@ -152,6 +152,8 @@ def test_params_are_checked() -> None:
         ReIdParams(min_inliers=3)
     with pytest.raises(ConfigError, match="ratio"):
         ReIdParams(ratio=1.5)
+    with pytest.raises(ConfigError, match="guided_max_bits"):
+        ReIdParams(guided_max_bits=300)
 
 
 def test_hamming_matrix_counts_bits() -> None:
@@ -183,6 +185,30 @@ def test_revisit_with_a_prior_reidentifies_the_room(
     assert float(e[:, 0].max()) <= MAX_FIX_ERROR_M
     assert float(np.median(e[:, 0])) <= MAX_FIX_ERROR_M / 2
     assert float(e[:, 1].max()) <= MAX_FIX_ERROR_RAD
+
+
+def test_guided_pass_reidentifies_more_and_stays_precise(
+    room: Room, revisit: list[RevisitFrame]
+) -> None:
+    """``guided_max_bits = 80``: after each accepted fix, the unmatched landmarks are taken
+    from the keypoints inside their ellipse projected from the fix.
+
+    Measured on the revisit of the test above (same seeds): 45 guided matches in the 53
+    accepted frames; the rate in the accepted frames rises from 88.2 % to 94.2 %, above the
+    issue's 90 %, and the precision is 99.71 % (99.84 % without). Over seeds 0-4
+    (experiments/frontend/reid.py, guided 80 bits): 92.6 % at 99.6 % precision.
+    """
+    base, _, _ = _score(room, _reid(room), revisit, PRIOR_STD_XYT, np.random.default_rng(2))
+    guided = _reid(room, params=ReIdParams(guided_max_bits=80))
+    s, assoc, errs = _score(room, guided, revisit, PRIOR_STD_XYT, np.random.default_rng(2))
+    assert s.frames_accepted == base.frames_accepted  # the pass runs after acceptance only
+    assert s.rate_accepted >= 0.90 > base.rate_accepted
+    assert s.precision >= MIN_PRECISION
+    assert sum(a.n_guided for a in assoc) > 0
+    for a in assoc:  # keypoint rows stay increasing, one landmark per keypoint
+        assert np.all(np.diff(a.keypoint_index) > 0)
+        assert np.unique(a.landmark_id[a.inlier]).shape[0] == int(a.inlier.sum())
+    assert float(errs[:, 0].max()) <= MAX_FIX_ERROR_M
 
 
 def test_revisit_without_a_prior_relocalises(room: Room, revisit: list[RevisitFrame]) -> None:

@@ -81,6 +81,11 @@ class ReIdParams:
         pose_gate_chi2: with a pose estimate, the verified pose must lie within this squared
             Mahalanobis distance of it (3 degrees of freedom; 16.27: the 99.9 % bound), else
             nothing is accepted.
+        guided_max_bits: after an accepted verification, the landmarks still unmatched are
+            projected from the verified pose, and an unmatched keypoint inside a landmark's
+            ``gate_sigma`` ellipse is taken as that landmark when its descriptor is within
+            this Hamming distance (the nearest in the ellipse; one-to-one; no ratio test,
+            the verified pose narrows the candidates). 0: no guided pass.
     """
 
     max_hamming_bits: int = 64
@@ -94,6 +99,7 @@ class ReIdParams:
     ransac_confidence: float = 0.999
     refine_rounds: int = 3
     pose_gate_chi2: float = 16.27
+    guided_max_bits: int = 0
 
     def __post_init__(self) -> None:
         for name in ("max_hamming_bits", "max_hamming_gated_bits"):
@@ -112,6 +118,10 @@ class ReIdParams:
             raise ConfigError(f"reid.pose_gate_chi2 must be > 0, got {self.pose_gate_chi2}")
         if self.refine_rounds < 1:
             raise ConfigError(f"reid.refine_rounds must be >= 1, got {self.refine_rounds}")
+        if not 0 <= self.guided_max_bits <= 8 * DESCRIPTOR_BYTES:
+            raise ConfigError(
+                f"reid.guided_max_bits must be in [0, 256], got {self.guided_max_bits}"
+            )
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -132,6 +142,7 @@ class Association:
         n_rejected_descriptor: gated keypoints with no descriptor match (too far, ratio test,
             or a landmark claimed by a nearer keypoint).
         n_rejected_verification: tentative matches the verification rejected.
+        n_guided: accepted matches added by the guided pass (``guided_max_bits``).
     """
 
     keypoint_index: IntArray
@@ -145,6 +156,7 @@ class Association:
     n_rejected_gate: int
     n_rejected_descriptor: int
     n_rejected_verification: int
+    n_guided: int = 0
 
     @property
     def n_matched(self) -> int:
@@ -575,6 +587,16 @@ class ReIdentifier:
                 if not accepted:
                     pose = None
         n_rej_ver = int(kp.shape[0] - (inlier.sum() if accepted else 0))
+        n_guided = 0
+        if accepted and pose is not None and p.guided_max_bits > 0:
+            gk, gl = self._guided_matches(uv, desc, kp_described, kp, lm, pose)
+            n_guided = int(gk.shape[0])
+            if n_guided:
+                kp = np.concatenate([kp, gk])
+                lm = np.concatenate([lm, gl])
+                inlier = np.concatenate([inlier, np.ones(n_guided, dtype=np.bool_)])
+                o = np.argsort(kp, kind="stable")  # keypoint rows increasing, as documented
+                kp, lm, inlier = kp[o], lm[o], inlier[o]
         return Association(
             keypoint_index=kp,
             landmark_id=self.landmark_id[lm].copy(),
@@ -587,7 +609,51 @@ class ReIdentifier:
             n_rejected_gate=n_rej_gate,
             n_rejected_descriptor=n_rej_desc,
             n_rejected_verification=n_rej_ver,
+            n_guided=n_guided,
         )
+
+    def _guided_matches(
+        self,
+        uv: FloatArray,
+        desc: UInt8Array,
+        kp_described: BoolArray,
+        kp: IntArray,
+        lm: IntArray,
+        pose: PoseEstimate,
+    ) -> tuple[IntArray, IntArray]:
+        """The guided pass (``ReIdParams.guided_max_bits``) from a verified pose.
+
+        Returns:
+            ``(keypoint rows (G,), landmark rows (G,))`` of the new matches.
+        """
+        p = self.params
+        free_kp = kp_described.copy()
+        free_kp[kp] = False
+        free_lm = self._described.copy()
+        free_lm[lm] = False
+        pred, S, in_depth = projected_gate(
+            self.camera, self.mount, pose, self.xyz_m, self.cov, p.pixel_std_px
+        )
+        rows, cols = np.flatnonzero(free_kp), np.flatnonzero(free_lm & in_depth)
+        if rows.size == 0 or cols.size == 0:
+            return np.zeros(0, np.int64), np.zeros(0, np.int64)
+        r = uv[rows][:, None, :] - pred[cols][None, :, :]
+        d2 = np.einsum("nki,kij,nkj->nk", r, np.linalg.inv(S[cols]), r)
+        H = hamming_matrix(desc[rows], self.descriptors[cols])
+        ok = (d2 <= p.gate_sigma**2) & (H <= p.guided_max_bits)
+        cost = np.where(ok, d2, np.inf)
+        out_k: list[int] = []
+        out_l: list[int] = []
+        # greedy one-to-one on the Mahalanobis distance: the nearest pairs first
+        for flat in np.argsort(cost, axis=None, kind="stable").tolist():
+            i, j = divmod(flat, cols.size)
+            if not np.isfinite(cost[i, j]):
+                break
+            if i in out_k or j in out_l:
+                continue
+            out_k.append(i)
+            out_l.append(j)
+        return rows[out_k].astype(np.int64), cols[out_l].astype(np.int64)
 
     def _descriptor_matches(
         self, desc: UInt8Array, allowed: BoolArray, rivals: BoolArray, max_bits: int
